@@ -1,0 +1,47 @@
+"""The ``sril`` console command.
+
+Each subcommand lives in its own module of this package, exposing ``register(subparsers)``
+that adds its parser and sets ``func`` (called with the parsed namespace, returns an exit code).
+
+Examples:
+    >>> from sril_trl.cli import build_parser
+    >>> "record" in build_parser().format_help()
+    True
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# Subcommand modules, in the order `sril --help` lists them.
+SUBCOMMANDS = ("record", "downsample", "train", "eval", "bench", "sweep_cot", "demo")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sril", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in SUBCOMMANDS:
+        try:
+            module = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as err:
+            if err.name == f"{__name__}.{name}":
+                continue  # subcommand not written yet
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
