@@ -1,0 +1,34 @@
+"""Demonstration datasets: on-disk replay buffers, recording, and the ACT/ALOHA HDF5 layout."""
+from sril_trl.data.demos import (  # noqa: F401
+    episode_lengths,
+    load_demos,
+    load_episodes,
+    load_meta,
+    save_demos,
+    split_episodes,
+)
+
+__all__ = [
+    "episode_lengths",
+    "load_demos",
+    "load_episodes",
+    "load_meta",
+    "save_demos",
+    "split_episodes",
+    "record_demos",
+    "export_act_hdf5",
+    "import_act_hdf5",
+]
+
+
+def __getattr__(name):
+    # lazy: recording imports the simulator, HDF5 needs h5py
+    if name == "record_demos":
+        from sril_trl.data.record import record_demos
+
+        return record_demos
+    if name in ("export_act_hdf5", "import_act_hdf5"):
+        from sril_trl.data import act_hdf5
+
+        return getattr(act_hdf5, name)
+    raise AttributeError(name)

@@ -1,0 +1,64 @@
+"""``sril record``: scripted demonstrations into an on-disk dataset."""
+from __future__ import annotations
+
+import logging
+
+logger = logging.getLogger(__name__)
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    """``"120x160"`` -> (120, 160)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"image size must look like HxW (e.g. 120x160), got {text!r}") from None
+    return h, w
+
+
+def register(sub) -> None:
+    p = sub.add_parser("record", help="record scripted expert demonstrations")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=50, help="successful demos to keep")
+    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument("--cameras", default="top", help="comma-separated camera names (pixels)")
+    p.add_argument("--image-size", default="480x640", type=parse_image_size)
+    p.add_argument("--seed", type=int, default=0, help="first episode seed")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument(
+        "--spam-out", default=None,
+        help="also write a SPAM-downsampled copy of the dataset to this folder (see `sril downsample`)",
+    )
+    try:
+        from sril_trl.cli.downsample import add_spam_arguments
+    except ImportError:
+        add_spam_arguments = None
+    if add_spam_arguments is not None:
+        add_spam_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from sril_trl.data import record_demos
+
+    meta = record_demos(
+        args.task,
+        args.episodes,
+        args.out,
+        obs=args.obs,
+        cameras=tuple(c for c in args.cameras.split(",") if c),
+        image_size=args.image_size,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        overwrite=args.overwrite,
+    )
+    print(
+        f"{args.out}: {meta['episodes']} demos of {args.task}, expert success rate "
+        f"{100 * meta['expert_success_rate']:.1f}% ({meta['episodes']}/{meta['attempts']} attempts)"
+    )
+    if args.spam_out:
+        from sril_trl.cli.downsample import downsample_dataset, spam_from_args
+
+        downsample_dataset(args.out, args.spam_out, spam_from_args(args), overwrite=args.overwrite)
+    return 0

@@ -1,0 +1,144 @@
+"""Record scripted demonstrations into an on-disk dataset, resumably.
+
+Each attempt ``j`` draws its object poses from seed ``seed + j``; a replay that fails is discarded (ACT's
+rule), so ``episodes`` successful demos take ``attempts >= episodes`` tries. Finished episodes are kept in
+``<out>.partial/`` as they come; an interrupted run resumes from there, and the dataset itself appears at
+``<out>`` only when complete.
+
+Examples:
+    >>> import tempfile, os
+    >>> from sril_trl.data import load_meta, record_demos
+    >>> out = os.path.join(tempfile.mkdtemp(), "cube")
+    >>> meta = record_demos("transfer_cube", 2, out, seed=0, progress=False)
+    >>> meta["episodes"], meta["expert_success_rate"], load_meta(out)["task"]
+    (2, 1.0, 'transfer_cube')
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from sril_trl import keys
+from sril_trl.data.demos import atomic_write_json, save_demos
+
+__all__ = ["record_demos"]
+
+logger = logging.getLogger(__name__)
+
+PROGRESS_FILE = "progress.json"
+
+
+def _config(task, obs, cameras, image_size, seed, max_steps) -> dict:
+    return {
+        "task": task,
+        "obs": obs,
+        "cameras": list(cameras) if obs == "pixels" else [],
+        "image_size": list(image_size),
+        "seed": seed,
+        "max_steps": max_steps,
+        "dt": keys.DT,
+        "control": "joint",
+    }
+
+
+def record_demos(
+    task: str,
+    episodes: int,
+    out: str | os.PathLike,
+    *,
+    obs: str = "state",
+    cameras: Sequence[str] = ("top",),
+    image_size: tuple[int, int] = (480, 640),
+    seed: int = 0,
+    max_steps: int | None = None,
+    max_attempts: int | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Record ``episodes`` successful scripted demos of ``task`` into the dataset ``out``.
+
+    Returns the dataset metadata (also in ``out/meta.json``), with the expert success rate
+    ``episodes / attempts`` and the seeds kept. Pixel datasets store images for the root observation
+    only (the ``next`` images of step t are the root images of step t + 1).
+    """
+    from sril_trl.envs import get_task, run_expert
+
+    get_task(task)  # unknown task: fail before anything is written
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    config = _config(task, obs, cameras, image_size, seed, max_steps)
+    max_attempts = max_attempts or 2 * episodes + 10
+    partial = out.with_name(out.name + ".partial")
+    progress_file = partial / PROGRESS_FILE
+    state = {"config": config, "attempts": 0, "kept_seeds": [], "failed_seeds": []}
+    if progress_file.exists():
+        saved = json.loads(progress_file.read_text())
+        if saved["config"] != config:
+            raise ValueError(
+                f"{partial} holds an interrupted recording with another configuration "
+                f"({saved['config']}); remove it or record with the same options"
+            )
+        state = saved
+        logger.info("resuming %s: %d episodes kept after %d attempts", out, len(state["kept_seeds"]), state["attempts"])
+    partial.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(state, progress_file)
+
+    bar = tqdm(total=episodes, initial=len(state["kept_seeds"]), desc=f"record {task}", disable=not progress)
+    while len(state["kept_seeds"]) < episodes:
+        if state["attempts"] >= max_attempts:
+            raise RuntimeError(
+                f"only {len(state['kept_seeds'])}/{episodes} successful demos of {task} after "
+                f"{state['attempts']} attempts; the expert is failing (see the log)"
+            )
+        episode_seed = seed + state["attempts"]
+        index = len(state["kept_seeds"])
+        episode, success = run_expert(
+            task, episode_seed, obs=obs, cameras=cameras, image_size=image_size,
+            episode=index, max_steps=max_steps,
+        )
+        state["attempts"] += 1
+        if success:
+            episode.pop(("next", "observation", "image"), None)
+            final = partial / f"ep_{index:05d}"
+            tmp = partial / f".ep_{index:05d}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.rmtree(final, ignore_errors=True)
+            episode.memmap(tmp, num_threads=0)
+            os.replace(tmp, final)
+            state["kept_seeds"].append(episode_seed)
+            bar.update(1)
+        else:
+            state["failed_seeds"].append(episode_seed)
+            logger.info("%s seed %d: replay failed, discarded", task, episode_seed)
+        atomic_write_json(state, progress_file)
+        bar.set_postfix(success=f"{len(state['kept_seeds'])}/{state['attempts']}")
+    bar.close()
+
+    data = torch.cat(
+        [TensorDict.load_memmap(partial / f"ep_{i:05d}").clone() for i in range(episodes)], 0
+    )
+    meta = dict(config)
+    meta.update(
+        expert_success_rate=len(state["kept_seeds"]) / state["attempts"],
+        attempts=state["attempts"],
+        seeds=state["kept_seeds"],
+        failed_seeds=state["failed_seeds"],
+    )
+    meta = save_demos(data, out, meta, overwrite=overwrite)
+    shutil.rmtree(partial, ignore_errors=True)
+    logger.info(
+        "%s: %d demos, expert success %.1f%% (%d attempts)",
+        out, episodes, 100 * meta["expert_success_rate"], meta["attempts"],
+    )
+    return meta

@@ -1,0 +1,5 @@
+"""Task registry. Importing this package registers every task module listed here."""
+from sril_trl.envs.tasks.base import TASKS, Task, get_task, register_task  # noqa: F401
+from sril_trl.envs.tasks import act_tasks  # noqa: F401  (registers transfer_cube, bimanual_insertion)
+
+__all__ = ["TASKS", "Task", "get_task", "register_task"]

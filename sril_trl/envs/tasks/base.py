@@ -1,0 +1,186 @@
+"""Task definitions: scene, object randomization, reward stages, table columns and scripted expert.
+
+A task is a :class:`Task` subclass registered in :data:`TASKS` with :func:`register_task`; everything
+else (``make_env``, ``run_expert``, ``sril record``, ``sril bench``) looks tasks up there.
+
+Examples:
+    >>> from sril_trl.envs.tasks import TASKS
+    >>> task = TASKS["transfer_cube"]
+    >>> task.columns
+    (('Lift', 2), ('Transfer', 4))
+    >>> task.column_rates([1, 2, 4, 4])  # max stage reached in four episodes
+    {'Lift': 0.75, 'Transfer': 0.5}
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Sequence
+
+import mujoco
+import numpy as np
+
+__all__ = [
+    "Task",
+    "TASKS",
+    "register_task",
+    "get_task",
+    "ContactSet",
+    "Waypoint",
+    "interpolate_waypoints",
+    "quat_mul",
+    "axis_angle_quat",
+    "MAX_STAGE",
+]
+
+MAX_STAGE = 4
+
+TASKS: dict[str, "Task"] = {}
+
+
+def register_task(cls: type["Task"]) -> type["Task"]:
+    """Class decorator adding one instance of the task to :data:`TASKS`."""
+    task = cls()
+    if task.name in TASKS:
+        raise ValueError(f"task {task.name!r} registered twice")
+    TASKS[task.name] = task
+    return cls
+
+
+def get_task(name: str) -> "Task":
+    """The registered task ``name``; a clear error listing the known ids otherwise."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known tasks: {sorted(TASKS)}") from None
+
+
+class ContactSet:
+    """The geom pairs in contact at one instant, queried by groups of geom ids (order-free)."""
+
+    def __init__(self, physics):
+        ngeom = physics.model.ngeom
+        self._touch = np.zeros((ngeom, ngeom), dtype=bool)
+        ncon = physics.data.ncon
+        if ncon:
+            geoms = physics.data.ptr.contact.geom[:ncon]
+            self._touch[geoms[:, 0], geoms[:, 1]] = True
+            self._touch[geoms[:, 1], geoms[:, 0]] = True
+
+    def touching(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """True if any geom of ``a`` touches any geom of ``b``."""
+        return bool(self._touch[np.ix_(a, b)].any())
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One end-effector keyframe of a scripted arm: step, position, orientation, gripper (0..1)."""
+
+    t: int
+    xyz: Sequence[float]
+    quat: Sequence[float]
+    gripper: float
+
+
+def interpolate_waypoints(waypoints: Sequence[Waypoint], n_steps: int) -> np.ndarray:
+    """Per-step [n_steps, 8] (xyz, quat, gripper) by linear interpolation, as ACT's scripted policies."""
+    ts = np.array([w.t for w in waypoints], dtype=float)
+    if np.any(np.diff(ts) <= 0):
+        raise ValueError(f"waypoint times must increase strictly, got {ts.tolist()}")
+    values = np.array([[*w.xyz, *w.quat, w.gripper] for w in waypoints], dtype=float)
+    steps = np.arange(n_steps, dtype=float)
+    return np.stack([np.interp(steps, ts, values[:, j]) for j in range(values.shape[1])], axis=1)
+
+
+def quat_mul(a, b) -> np.ndarray:
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
+    return out
+
+
+def axis_angle_quat(axis, degrees: float) -> np.ndarray:
+    out = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(out, np.asarray(axis, float), np.deg2rad(degrees))
+    return out
+
+
+class Task:
+    """Base class of a bimanual task. Subclasses set the class attributes and implement the hooks.
+
+    Class attributes:
+        name: task id (``make_env`` argument).
+        paper_name: the name in the SRIL paper's Table I.
+        scene_xml: gym-aloha scene file per control mode ("joint", "ee") the scene is built from.
+        object_joints: names of the objects' free joints, in ``env_state`` order (7 qpos each).
+        columns: the two Table I columns as (name, minimum stage).
+        max_steps: episode length (control steps of DT = 0.02 s).
+    """
+
+    name: ClassVar[str]
+    paper_name: ClassVar[str]
+    scene_xml: ClassVar[dict[str, str]]
+    object_joints: ClassVar[tuple[str, ...]]
+    columns: ClassVar[tuple[tuple[str, int], tuple[str, int]]]
+    max_steps: ClassVar[int] = 400
+
+    @property
+    def env_state_dim(self) -> int:
+        return 7 * len(self.object_joints)
+
+    # -- scene ---------------------------------------------------------------------------------
+    def build_spec(self, control: str) -> mujoco.MjSpec:
+        """The scene for ``control`` ("joint" or "ee"). Default: gym-aloha's file as shipped."""
+        from sril_trl.envs.scene import load_spec
+
+        return load_spec(self.scene_xml[control])
+
+    def bind(self, physics) -> "BoundTask":
+        """Resolve names to ids once per compiled model."""
+        return BoundTask(self, physics)
+
+    # -- randomization ---------------------------------------------------------------------------
+    def sample_object_poses(self, rng: np.random.Generator) -> np.ndarray:
+        """Free-joint qpos of every object, concatenated ([7 * n_objects])."""
+        raise NotImplementedError
+
+    # -- reward ------------------------------------------------------------------------------------
+    def stage(self, bound: "BoundTask", contacts: ContactSet, physics) -> int:
+        """Stage 0..4 reached at this instant (4 = success)."""
+        raise NotImplementedError
+
+    def column_rates(self, max_stages: Sequence[int]) -> dict[str, float]:
+        """Fraction of episodes whose max stage reached each column's threshold."""
+        stages = np.asarray(max_stages)
+        if stages.size == 0:
+            return {name: float("nan") for name, _ in self.columns}
+        return {name: float(np.mean(stages >= lo)) for name, lo in self.columns}
+
+    # -- scripted expert -------------------------------------------------------------------------
+    def expert_waypoints(
+        self, init_left: np.ndarray, init_right: np.ndarray, object_poses: np.ndarray
+    ) -> tuple[list[Waypoint], list[Waypoint]]:
+        """(left, right) end-effector waypoints from the initial mocap poses and object poses."""
+        raise NotImplementedError
+
+
+class BoundTask:
+    """A task bound to one compiled model: geom-id groups and object qpos addresses."""
+
+    def __init__(self, task: Task, physics):
+        self.task = task
+        model = physics.model
+        self._model = model
+        adr = []
+        for joint in task.object_joints:
+            jid = model.name2id(joint, "joint")
+            start = model.jnt_qposadr[jid]
+            adr.extend(range(start, start + 7))
+        self.object_qpos_adr = np.asarray(adr, dtype=np.int64)
+        self._geom_cache: dict[tuple[str, ...], np.ndarray] = {}
+
+    def geoms(self, *names: str) -> np.ndarray:
+        """Geom ids of the named geoms (cached: stage functions run every step)."""
+        ids = self._geom_cache.get(names)
+        if ids is None:
+            ids = np.asarray([self._model.name2id(n, "geom") for n in names], dtype=np.int64)
+            self._geom_cache[names] = ids
+        return ids

@@ -1,0 +1,8 @@
+import os
+
+# Headless rendering before anything imports MuJoCo's GL context.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
