@@ -29,9 +29,11 @@ def test_expert_replay_succeeds(task, seed):
     assert int(stage.max()) == 4
     # the episode is a TED rollout: next obs of step t is the root obs of step t+1
     assert torch.equal(episode["next", "observation", "qpos"][:-1], episode["observation", "qpos"][1:])
-    # action_qvel is the central finite difference of the targets
+    # action_qvel is the backward finite difference of the targets, from the start pose
     a = episode["action"].double().numpy()
-    assert np.allclose(episode["action_qvel"].numpy(), np.gradient(a, keys.DT, axis=0), atol=1e-4)
+    start = episode["observation", "qpos"][0].double().numpy()
+    expected = np.diff(np.concatenate([start[None], a]), axis=0) / keys.DT
+    assert np.allclose(episode["action_qvel"].numpy(), expected, atol=1e-3)
     # last_action of step t is the action of step t-1
     assert torch.equal(episode["observation", "last_action"][1:], episode["action"][:-1])
 

@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
+
+from sril_trl.cli.downsample import add_spam_arguments, downsample_dataset, spam_from_args
 
 logger = logging.getLogger(__name__)
 
@@ -30,12 +33,8 @@ def register(sub) -> None:
         "--spam-out", default=None,
         help="also write a SPAM-downsampled copy of the dataset to this folder (see `sril downsample`)",
     )
-    try:
-        from sril_trl.cli.downsample import add_spam_arguments
-    except ImportError:
-        add_spam_arguments = None
-    if add_spam_arguments is not None:
-        add_spam_arguments(p)
+    p.add_argument("--spam-plot", default=None, help="Fig. 2-style PNG of the first SPAM episode")
+    add_spam_arguments(p, prefix="spam-")
     p.set_defaults(func=run)
 
 
@@ -58,7 +57,10 @@ def run(args) -> int:
         f"{100 * meta['expert_success_rate']:.1f}% ({meta['episodes']}/{meta['attempts']} attempts)"
     )
     if args.spam_out:
-        from sril_trl.cli.downsample import downsample_dataset, spam_from_args
-
-        downsample_dataset(args.out, args.spam_out, spam_from_args(args), overwrite=args.overwrite)
+        summary = downsample_dataset(
+            Path(args.out), Path(args.spam_out), spam_from_args(args, prefix="spam-"),
+            plot=args.spam_plot and Path(args.spam_plot), overwrite=args.overwrite,
+        )
+        print(f"{args.spam_out}: SPAM kept {summary['kept']} / {summary['original']} steps "
+              f"({100 * summary['kept_ratio']:.1f}%)")
     return 0

@@ -112,7 +112,8 @@ def run_expert(
 
     Returns:
         (episode, success): the joint-space replay in TED layout with ``action``, ``action_qvel``
-        (target joint velocities, central finite difference of the targets), ``episode`` and ``step``;
+        (target joint velocities: backward finite difference of the targets,
+        ``(action[t] - last_action[t]) / DT``), ``episode`` and ``step``;
         ``success`` is True when the replay reached stage 4.
     """
     joint_traj, poses, ee_stage = ee_rollout(task, seed, max_steps=max_steps)
@@ -125,9 +126,8 @@ def run_expert(
     )
     if ee_stage < MAX_STAGE:
         logger.debug("%s seed %d: the end-effector rollout itself failed (stage %d)", task, seed, ee_stage)
-    targets = rollout["action"].double().numpy()
-    qvel = np.gradient(targets, keys.DT, axis=0) if n > 1 else np.zeros_like(targets)
-    rollout[keys.ACTION_QVEL] = torch.as_tensor(qvel, dtype=torch.float32)
+    qvel = (rollout["action"].double() - rollout[keys.LAST_ACTION].double()) / keys.DT
+    rollout[keys.ACTION_QVEL] = qvel.float()
     rollout[keys.EPISODE] = torch.full((n,), episode, dtype=torch.int64)
     rollout["step"] = torch.arange(n)
     # the replay's own bookkeeping keys are not part of a demonstration

@@ -126,6 +126,9 @@ class BimanualInsertion(Task):
     #: final meet offset of each gripper from the centre (ACT: 0.05; 0.045 makes the joint replays
     #: succeed on MuJoCo >= 3, where the peg otherwise stops about 1 mm short of the pin)
     meet_offset = 0.045
+    #: height of the right gripper over the left at the meet point (ACT: 0.00715, with which 5/45
+    #: end-effector rollouts jam the peg on the socket rim on MuJoCo >= 3; 0.01: 45/45)
+    lift_right = 0.010
 
     def sample_object_poses(self, rng):
         peg = uniform_pose(rng, (0.1, 0.2), (0.4, 0.6), 0.05)
@@ -156,7 +159,7 @@ class BimanualInsertion(Task):
         quat_right = quat_mul(init_right[3:], axis_angle_quat([0, 1, 0], -60))
         quat_left = quat_mul(init_right[3:], axis_angle_quat([0, 1, 0], 60))
         meet = np.array([0, 0.5, 0.15])
-        lift_right = 0.00715
+        lift_right = self.lift_right
         off = self.meet_offset
         left = [
             Waypoint(0, init_left[:3], init_left[3:], 0),  # sleep

@@ -1,0 +1,587 @@
+"""SPAM downsampling (SRIL paper eq. 4-8) as a TorchRL replay-buffer transform.
+
+The subconscious pattern awareness matrix (SPAM) scores every step of a demonstration by its
+motion intention: the target joint velocities ``action_qvel`` and the gripper torques ``eeft``.
+Steps of high intention (fast transit motion) are sampled sparsely, steps of low intention (slow,
+precise motion) densely:
+
+1. ``x[t] = concat(mean_n |v[n, t]|, mean_n |e[n, t]|)``; ``mode="dataset"`` averages over the
+   demonstrations still running at step ``t``, ``mode="episode"`` uses each episode's own signal;
+2. ``N(x)``: per-dimension min-max normalization to ``[0, 1]`` over all steps (a dimension whose
+   range is at most :data:`CONSTANT_ATOL` is constant and maps to 0);
+3. ``I[t] = N(x[t]) . w`` with ``w >= 0`` normalized to sum 1 (default uniform);
+4. ``L[t]``: zero-phase Butterworth low-pass of ``I`` (``scipy.signal.butter`` + ``filtfilt``),
+   clipped to ``[0, 1]``;
+5. stride ``s[t] = floor(M * L[t]) + 1`` with ``M = fd / fm``;
+6. kept indices ``k_0 = 0``, ``k_{i+1} = k_i + s[k_i]`` while ``< T``; the last step ``T - 1`` is
+   always kept.
+
+:class:`SPAMDownsample` applies this on the write path of a replay buffer (``rb.extend`` calls the
+transform's inverse), so the buffer stores the downsampled ("subconscious") dataset; sampling is
+left untouched.
+
+Examples:
+    >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+    >>> from sril_trl.data.synthetic import synthetic_dataset
+    >>> from sril_trl.transforms.spam import SPAMDownsample
+    >>> data = synthetic_dataset([60, 80])
+    >>> spam = SPAMDownsample().fit(data)
+    >>> rb = TensorDictReplayBuffer(storage=LazyTensorStorage(200), transform=spam)
+    >>> _ = rb.extend(data)
+    >>> len(rb) == sum(len(spam.indices(data[data["episode"] == i])) for i in (0, 1)) < 140
+    True
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from scipy.signal import butter, filtfilt
+from tensordict import NestedKey, TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
+
+from sril_trl import keys
+
+__all__ = ["SPAMDownsample", "CONSTANT_ATOL", "kept_indices_from_stride"]
+
+logger = logging.getLogger(__name__)
+
+#: a signal dimension whose range (max - min) over the profile is at most this is constant (-> 0)
+CONSTANT_ATOL = 1e-6
+_MODES = ("dataset", "episode")
+_DONE_KEYS = ("done", "terminated", "truncated")
+
+
+def kept_indices_from_stride(stride: Sequence[int] | np.ndarray) -> np.ndarray:
+    """Kept indices of eq. 6: ``k_0 = 0``, ``k_{i+1} = k_i + s[k_i]`` while ``< T``, plus ``T - 1``.
+
+    Examples:
+        >>> kept_indices_from_stride([2, 1, 3, 1, 1, 1, 1]).tolist()
+        [0, 2, 5, 6]
+    """
+    stride = np.asarray(stride)
+    T = len(stride)
+    if T == 0:
+        return np.zeros(0, dtype=np.int64)
+    if (stride < 1).any():
+        raise ValueError(f"strides must be >= 1, got min {stride.min()}")
+    kept = [0]
+    while kept[-1] + int(stride[kept[-1]]) < T:
+        kept.append(kept[-1] + int(stride[kept[-1]]))
+    if kept[-1] != T - 1:
+        kept.append(T - 1)
+    return np.asarray(kept, dtype=np.int64)
+
+
+@dataclass
+class _Episode:
+    episode: int  # episode id
+    start: int  # offset of the first step in the flat tensordict
+    length: int
+
+
+class SPAMDownsample(Transform):
+    """Downsample whole demonstrations by their motion intention (SPAM, SRIL eq. 4-8).
+
+    A replay-buffer transform: ``rb.extend(flat_episodes)`` stores the downsampled episodes
+    (TorchRL calls :meth:`inv` on the write path); ``rb.sample()`` returns stored data unchanged.
+    The same is available as a plain function, :meth:`downsample`.
+
+    Args:
+        fd: original sampling (control) frequency in Hz.
+        fm: target minimum sampling frequency in Hz (``0 < fm < fd``); strides are ``1..M+1``
+            with ``M = fd / fm``.
+        cutoff_hz: cutoff of the Butterworth low-pass in Hz (``0 < cutoff_hz < fd / 2``).
+        order: Butterworth filter order (``>= 1``).
+        weights: ``w`` of eq. 4, one non-negative weight per signal dimension (velocity dims
+            then torque dims, 14 + 2 for the ViperX data), normalized to sum 1. ``None``: uniform.
+        mode: ``"dataset"`` (the paper: one profile averaged over the demonstrations, needs
+            :meth:`fit`) or ``"episode"`` (each episode's own profile, no fit).
+        velocity_key: per-step target joint velocities ``v`` (``[T, 14]``).
+        torque_key: per-step gripper torques ``e`` (``[T, 2]``).
+        episode_key: integer episode id of each step; a flat batch is split into its
+            (contiguous) episodes by this key.
+        action_key: executed joint targets, used to recompute ``last_action`` and the velocity.
+        last_action_key: the observation of the previous command, recomputed on kept steps.
+
+    Downsampled episode layout (TED). With kept indices ``k_0 < ... < k_{n-1} = T - 1`` and
+    ``k_n := T``, kept step ``i`` holds:
+
+    - every root entry (observations, images, state, action, ...) of original step ``k_i``;
+    - ``next`` = the original ``next`` of step ``k_{i+1} - 1``: the transition that arrives at
+      ``k_{i+1}``, so the next observation is the root observation of kept step ``i + 1`` and
+      ``reward``/``stage``/``success`` are those reached there (for the last kept step: the
+      original ``next`` of ``T - 1``);
+    - ``step`` renumbered ``0..n-1`` and ``step_orig`` the original step;
+    - ``last_action`` = the action of kept step ``i - 1`` (kept step 0: unchanged, the start
+      pose), and ``next`` ``last_action`` = the action of kept step ``i``: the policy sends the
+      kept actions back to back;
+    - the velocity target ``(a[k_i] - a[k_{i-1}]) / dt`` with ``dt = 1 / fd`` (kept step 0:
+      unchanged): the recorded convention ``v[t] = (a[t] - last_action[t]) / dt`` applied to the
+      kept actions, since the downsampled trajectory is executed one kept action per control
+      step, not over the elapsed original time;
+    - root done flags False; ``next`` done flags False except on the last kept step, which keeps
+      the original ``next`` flags of ``T - 1``; episode ids are preserved.
+
+    Short episodes: ``filtfilt`` pads by odd extension of ``3 * (order + 1)`` steps; an episode
+    (or dataset profile) of ``T`` steps uses ``padlen = min(3 * (order + 1), T - 1)``, so a short
+    episode is still filtered (less smoothly; clipping keeps ``L`` in ``[0, 1]``) and a 1-step
+    episode keeps its only step.
+
+    Examples:
+        >>> import torch
+        >>> from sril_trl.data.synthetic import synthetic_dataset
+        >>> from sril_trl.transforms.spam import SPAMDownsample
+        >>> data = synthetic_dataset([50, 70])
+        >>> spam = SPAMDownsample(fm=10.0).fit(data)
+        >>> spam.profile()["stride"].shape, int(spam.profile()["stride"].max()) <= 6
+        (torch.Size([70]), True)
+        >>> ds = spam.downsample(data)
+        >>> ds["step"][ds["episode"] == 0].tolist() == list(range(int((ds["episode"] == 0).sum())))
+        True
+        >>> bool(ds["next", "done"].sum() == 2), bool(ds["done"].any())
+        (True, False)
+        >>> spam.summary(data)["kept"] == ds.shape[0]
+        True
+    """
+
+    def __init__(
+        self,
+        fd: float = 50.0,
+        fm: float = 10.0,
+        cutoff_hz: float = 2.0,
+        order: int = 2,
+        weights: Sequence[float] | torch.Tensor | None = None,
+        mode: str = "dataset",
+        velocity_key: NestedKey = keys.ACTION_QVEL,
+        torque_key: NestedKey = keys.EEFT,
+        episode_key: NestedKey = keys.EPISODE,
+        *,
+        action_key: NestedKey = keys.ACTION_KEY,
+        last_action_key: NestedKey = keys.LAST_ACTION,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        fd, fm, cutoff_hz = float(fd), float(fm), float(cutoff_hz)
+        if not (math.isfinite(fd) and fd > 0):
+            raise ValueError(f"fd must be a positive frequency in Hz, got {fd}")
+        if not (math.isfinite(fm) and 0 < fm < fd):
+            raise ValueError(f"fm must satisfy 0 < fm < fd = {fd} Hz, got fm={fm}")
+        if not (math.isfinite(cutoff_hz) and 0 < cutoff_hz < fd / 2):
+            raise ValueError(
+                f"cutoff_hz must satisfy 0 < cutoff_hz < fd / 2 = {fd / 2} Hz (Nyquist), got {cutoff_hz}"
+            )
+        if isinstance(order, bool) or int(order) != order or order < 1:
+            raise ValueError(f"order must be an integer >= 1, got {order!r}")
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        self.fd, self.fm, self.cutoff_hz, self.order, self.mode = fd, fm, cutoff_hz, int(order), mode
+        self.weights = None if weights is None else self._check_weights(weights)
+        self.velocity_key = velocity_key
+        self.torque_key = torque_key
+        self.episode_key = episode_key
+        self.action_key = action_key
+        self.last_action_key = last_action_key
+        self._ba = butter(self.order, self.cutoff_hz, fs=self.fd)
+        self._fitted: TensorDict | None = None
+
+    # ------------------------------------------------------------------ parameters
+    @property
+    def M(self) -> float:
+        """Temporal scaling factor ``fd / fm`` (the largest stride is ``floor(M) + 1``)."""
+        return self.fd / self.fm
+
+    @property
+    def dt(self) -> float:
+        """Control period ``1 / fd`` of the original and of the downsampled trajectory."""
+        return 1.0 / self.fd
+
+    @property
+    def fitted(self) -> bool:
+        return self._fitted is not None
+
+    def params(self) -> dict[str, Any]:
+        """The constructor parameters, JSON-serializable (for dataset metadata)."""
+        return {
+            "fd": self.fd,
+            "fm": self.fm,
+            "cutoff_hz": self.cutoff_hz,
+            "order": self.order,
+            "weights": None if self.weights is None else self.weights.tolist(),
+            "mode": self.mode,
+            "velocity_key": _key_json(self.velocity_key),
+            "torque_key": _key_json(self.torque_key),
+            "episode_key": _key_json(self.episode_key),
+        }
+
+    def __repr__(self) -> str:
+        p = self.params()
+        w = "None" if p["weights"] is None else f"[{len(p['weights'])}]"
+        return (
+            f"{type(self).__name__}(fd={self.fd}, fm={self.fm}, cutoff_hz={self.cutoff_hz}, "
+            f"order={self.order}, weights={w}, mode={self.mode!r}, fitted={self.fitted})"
+        )
+
+    @staticmethod
+    def _check_weights(weights) -> np.ndarray:
+        w = np.asarray(
+            weights.detach().cpu().numpy() if isinstance(weights, torch.Tensor) else weights,
+            dtype=np.float64,
+        )
+        if w.ndim != 1 or w.size == 0:
+            raise ValueError(f"weights must be a 1-D sequence of floats, got shape {w.shape}")
+        if not np.isfinite(w).all() or (w < 0).any():
+            raise ValueError(f"weights must be finite and >= 0, got {w.tolist()}")
+        if w.sum() <= 0:
+            raise ValueError("weights must not be all zero")
+        return w
+
+    def _normalized_weights(self, dims: tuple[int, int]) -> np.ndarray:
+        D = sum(dims)
+        if self.weights is None:
+            return np.full(D, 1.0 / D)
+        if self.weights.size != D:
+            raise ValueError(
+                f"weights has length {self.weights.size}, expected {D} = {dims[0]} velocity dims "
+                f"({self.velocity_key!r}) + {dims[1]} torque dims ({self.torque_key!r})"
+            )
+        return self.weights / self.weights.sum()
+
+    # ------------------------------------------------------------------ signals and profiles
+    def _signals(self, data: TensorDictBase) -> tuple[np.ndarray, tuple[int, int]]:
+        """``concat(|v|, |e|)`` of every step, float64 ``[B, D]``."""
+        parts = []
+        for name, key in (("velocity_key", self.velocity_key), ("torque_key", self.torque_key)):
+            value = _get(data, key, name)
+            parts.append(value.detach().reshape(data.shape[0], -1).cpu().double().abs().numpy())
+        return np.concatenate(parts, axis=1), (parts[0].shape[1], parts[1].shape[1])
+
+    def _profile_from_x(self, x: np.ndarray, dims: tuple[int, int]) -> dict[str, np.ndarray]:
+        lo, rng = x.min(0), x.max(0) - x.min(0)
+        const = rng <= CONSTANT_ATOL
+        signal = np.where(const, 0.0, (x - lo) / np.where(const, 1.0, rng))
+        intention = signal @ self._normalized_weights(dims)
+        b, a = self._ba
+        padlen = min(3 * max(len(a), len(b)), len(intention) - 1)
+        low = np.clip(filtfilt(b, a, intention, padlen=padlen), 0.0, 1.0)
+        stride = np.floor(self.M * low).astype(np.int64) + 1
+        return {"signal": signal, "I": intention, "L": low, "stride": stride}
+
+    @staticmethod
+    def _to_td(profile: dict[str, np.ndarray]) -> TensorDict:
+        T = len(profile["I"])
+        return TensorDict({k: torch.as_tensor(v) for k, v in profile.items()}, batch_size=[T])
+
+    def fit(self, data: TensorDictBase) -> SPAMDownsample:
+        """Compute the dataset profile from a flat tensordict (or replay buffer) of many episodes.
+
+        In ``mode="episode"`` this only checks the data (each episode uses its own profile).
+        Returns ``self``.
+        """
+        data = _as_td(data)
+        episodes = self._split(data)
+        x, dims = self._signals(data)
+        self._normalized_weights(dims)  # weight length check
+        if self.mode == "episode":
+            return self
+        T = max(ep.length for ep in episodes)
+        total = np.zeros((T, x.shape[1]))
+        count = np.zeros(T)
+        for ep in episodes:
+            total[: ep.length] += x[ep.start : ep.start + ep.length]
+            count[: ep.length] += 1
+        profile = self._profile_from_x(total / count[:, None], dims)
+        profile["count"] = count.astype(np.int64)
+        self._fitted = self._to_td(profile)
+        self._fit_dims = dims
+        logger.info(
+            "SPAM fitted on %d episodes (%d..%d steps), mean stride %.2f",
+            len(episodes), min(ep.length for ep in episodes), T, profile["stride"].mean(),
+        )
+        return self
+
+    def _episode_profile(self, x: np.ndarray, dims: tuple[int, int], ep: _Episode) -> TensorDict:
+        if self.mode == "episode":
+            return self._to_td(self._profile_from_x(x[ep.start : ep.start + ep.length], dims))
+        if self._fitted is None:
+            raise RuntimeError(
+                "SPAMDownsample(mode='dataset') is not fitted: call spam.fit(data) on the "
+                "demonstrations first (or use mode='episode')"
+            )
+        if dims != self._fit_dims:
+            raise ValueError(f"signal dims {dims} differ from the fitted ones {self._fit_dims}")
+        if ep.length > self._fitted.shape[0]:
+            raise ValueError(
+                f"episode {ep.episode} has {ep.length} steps, longer than the fitted dataset "
+                f"profile ({self._fitted.shape[0]} steps): fit on data that includes it"
+            )
+        return self._fitted[: ep.length]
+
+    def profile(self, episode_td: TensorDictBase | None = None) -> TensorDict:
+        """``signal`` (N(x), ``[T, D]``), ``I``, ``L`` and ``stride`` per step, as a TensorDict ``[T]``.
+
+        Without an episode: the fitted dataset profile (with ``count``, the number of episodes
+        averaged at each step). With one: the profile that episode is downsampled with.
+        """
+        if episode_td is None:
+            if self._fitted is None:
+                raise RuntimeError(
+                    "profile() without an episode needs a fitted mode='dataset' transform; "
+                    "call fit(data) or pass an episode"
+                )
+            return self._fitted.clone()
+        episode_td = _as_td(episode_td)
+        ep = self._single_episode(episode_td)
+        x, dims = self._signals(episode_td)
+        return self._episode_profile(x, dims, ep).clone()
+
+    def indices(self, episode_td: TensorDictBase) -> torch.Tensor:
+        """Kept step indices (LongTensor) of one episode ``[T]``."""
+        stride = self.profile(episode_td)["stride"].numpy()
+        return torch.as_tensor(kept_indices_from_stride(stride))
+
+    # ------------------------------------------------------------------ episodes
+    def _split(self, data: TensorDictBase) -> list[_Episode]:
+        if data.batch_dims != 1:
+            raise ValueError(
+                f"SPAMDownsample expects a flat tensordict of steps (batch_size [B]), got "
+                f"batch_size {list(data.batch_size)}"
+            )
+        if data.shape[0] == 0:
+            return []
+        ids = _get(data, self.episode_key, "episode_key").reshape(data.shape[0])
+        run_ids, counts = torch.unique_consecutive(ids.cpu(), return_counts=True)
+        if run_ids.unique().numel() != run_ids.numel():
+            raise ValueError(
+                f"episodes must be contiguous in the flat data: ids under {self.episode_key!r} "
+                f"come back after other episodes ({run_ids.tolist()[:20]}...)"
+            )
+        starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)[:-1]])
+        return [
+            _Episode(int(e), int(s), int(n))
+            for e, s, n in zip(run_ids.tolist(), starts.tolist(), counts.tolist())
+        ]
+
+    def _single_episode(self, td: TensorDictBase) -> _Episode:
+        if td.batch_dims != 1 or td.shape[0] == 0:
+            raise ValueError(f"expected one episode with batch_size [T>0], got {list(td.batch_size)}")
+        if _has(td, self.episode_key):
+            episodes = self._split(td)
+            if len(episodes) != 1:
+                raise ValueError(
+                    f"expected a single episode, got episodes {[e.episode for e in episodes]}; "
+                    "use downsample() / summary() for flat multi-episode data"
+                )
+            return episodes[0]
+        return _Episode(-1, 0, td.shape[0])
+
+    def _plan(self, data: TensorDictBase) -> list[tuple[_Episode, np.ndarray]]:
+        episodes = self._split(data)
+        if not episodes:
+            return []
+        x, dims = self._signals(data)
+        return [
+            (ep, kept_indices_from_stride(self._episode_profile(x, dims, ep)["stride"].numpy()))
+            for ep in episodes
+        ]
+
+    def summary(self, data: TensorDictBase) -> dict[str, Any]:
+        """Kept/original steps per episode and overall (JSON-serializable).
+
+        Examples:
+            >>> from sril_trl.data.synthetic import synthetic_dataset
+            >>> s = SPAMDownsample(mode="episode").summary(synthetic_dataset([30, 40]))
+            >>> s["original"], [e["episode"] for e in s["episodes"]], 0 < s["kept_ratio"] <= 1
+            (70, [0, 1], True)
+        """
+        plan = self._plan(_as_td(data))
+        episodes = [
+            {"episode": ep.episode, "original": ep.length, "kept": len(kept),
+             "ratio": len(kept) / ep.length}
+            for ep, kept in plan
+        ]
+        original = sum(e["original"] for e in episodes)
+        kept = sum(e["kept"] for e in episodes)
+        return {
+            "episodes": episodes,
+            "original": original,
+            "kept": kept,
+            "kept_ratio": kept / original if original else float("nan"),
+        }
+
+    # ------------------------------------------------------------------ downsampling
+    def downsample(self, data: TensorDictBase) -> TensorDictBase:
+        """Downsample a flat tensordict of whole episodes (see the class doc for the layout)."""
+        data = _as_td(data)
+        plan = self._plan(data)
+        if not plan:
+            return data
+        _get(data, self.action_key, "action_key")  # fail before gathering the kept rows
+        kept = torch.as_tensor(np.concatenate([ep.start + k for ep, k in plan]))
+        # next of kept step i comes from the original step k_{i+1} - 1 (k_n := T)
+        nxt = torch.as_tensor(
+            np.concatenate([ep.start + np.append(k[1:], ep.length) - 1 for ep, k in plan])
+        )
+        sizes = torch.as_tensor([len(k) for _, k in plan])
+        local = torch.cat([torch.arange(n) for n in sizes.tolist()])
+        first = local == 0
+        last = torch.zeros_like(first)
+        last[sizes.cumsum(0) - 1] = True
+
+        device = data.device
+        kept_d, nxt_d = kept.to(data.device or "cpu"), nxt.to(data.device or "cpu")
+        out = data.exclude("next")[kept_d]
+        if "next" in data.keys():
+            out.set("next", data.get("next")[nxt_d])
+        out = out.unlock_()
+
+        step = data.get("step", None)
+        step_orig = step[kept_d] if step is not None else torch.as_tensor(
+            np.concatenate([k for _, k in plan]), device=device
+        )
+        out.set("step_orig", step_orig)
+        out.set("step", local.to(step_orig.device, step_orig.dtype).reshape(step_orig.shape))
+
+        action = _get(out, self.action_key, "action_key")
+        prev = torch.where(first, 0, torch.arange(len(local)) - 1).to(action.device)
+        notfirst = ~first.to(action.device)
+        prev_action = action[prev]
+        if _has(out, self.last_action_key):
+            last_action = out.get(self.last_action_key).clone()
+            last_action[notfirst] = prev_action[notfirst]
+            out.set(self.last_action_key, last_action)
+        next_last_action = ("next", *_key_tuple(self.last_action_key))
+        if _has(out, next_last_action):
+            out.set(next_last_action, action.clone())
+        velocity = out.get(self.velocity_key).clone()
+        velocity[notfirst] = ((action - prev_action) / self.dt)[notfirst].to(velocity.dtype)
+        out.set(self.velocity_key, velocity)
+
+        for name in _DONE_KEYS:
+            if name in out.keys():
+                out.set(name, torch.zeros_like(out.get(name)))
+            if ("next", name) in out.keys(True):
+                flag = out.get(("next", name)).clone()
+                flag[~last.to(flag.device)] = False
+                out.set(("next", name), flag)
+        return out
+
+    # ------------------------------------------------------------------ TorchRL Transform API
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # the sample path: data in the buffer is already downsampled
+        return tensordict
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if _in_env(self):
+            raise RuntimeError(
+                "SPAMDownsample is a replay-buffer transform (it rewrites whole episodes on "
+                "rb.extend); it cannot be used inside a TransformedEnv"
+            )
+        if tensordict.batch_dims == 0:
+            raise ValueError(
+                "SPAMDownsample needs whole episodes: use rb.extend(flat_episodes), not rb.add(step)"
+            )
+        return self.downsample(tensordict)
+
+    # ------------------------------------------------------------------ figure
+    def plot(
+        self,
+        episode_td: TensorDictBase,
+        path: str | Path,
+        *,
+        joints: Sequence[int] = (0, 1, 2, 7, 8, 9),
+        title: str | None = None,
+    ) -> Path:
+        """Save a paper-Fig.2-style PNG of one episode: ``I``, ``L``, the stride and the kept
+        steps (top), a few joint targets with the kept steps marked (bottom).
+
+        Examples:
+            >>> import tempfile, os
+            >>> from sril_trl.data.synthetic import synthetic_episode
+            >>> spam = SPAMDownsample(mode="episode")
+            >>> with tempfile.TemporaryDirectory() as d:
+            ...     p = spam.plot(synthetic_episode(40), os.path.join(d, "spam.png"))
+            ...     p.stat().st_size > 0
+            True
+        """
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        episode_td = _as_td(episode_td)
+        prof = self.profile(episode_td)
+        kept = kept_indices_from_stride(prof["stride"].numpy())
+        t = np.arange(episode_td.shape[0]) / self.fd
+        fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        ax0.plot(t, prof["I"].numpy(), lw=0.8, color="0.6", label="I (SPAM)")
+        ax0.plot(t, prof["L"].numpy(), lw=2.0, color="C0", label="L (low-pass)")
+        ax0.vlines(t[kept], 0, 0.05, color="C3", lw=0.8, label=f"kept ({len(kept)}/{len(t)})")
+        ax0.set_ylim(-0.02, 1.02)
+        ax0.set_ylabel("intention")
+        twin = ax0.twinx()
+        twin.step(t, prof["stride"].numpy(), where="post", color="C1", lw=1.0, alpha=0.7)
+        twin.set_ylabel("stride", color="C1")
+        ax0.legend(loc="upper right", fontsize=8)
+        action = _get(episode_td, self.action_key, "action_key").reshape(len(t), -1).cpu().numpy()
+        for j in joints:
+            if j < action.shape[1]:
+                line, = ax1.plot(t, action[:, j], lw=0.8, label=f"joint {j}")
+                ax1.plot(t[kept], action[kept, j], "o", ms=3, color=line.get_color())
+        ax1.set_xlabel("time [s]")
+        ax1.set_ylabel("target position")
+        ax1.legend(loc="upper right", fontsize=7, ncol=3)
+        fig.suptitle(title or f"SPAM downsampling (fm={self.fm} Hz, fc={self.cutoff_hz} Hz, {self.mode})")
+        fig.tight_layout()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        return path
+
+
+# ---------------------------------------------------------------------- helpers
+def _key_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _key_json(key: NestedKey):
+    return key if isinstance(key, str) else list(key)
+
+
+def _has(td: TensorDictBase, key: NestedKey) -> bool:
+    return td.get(key, None) is not None
+
+
+def _get(td: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"SPAMDownsample: {name}={key!r} not found in the data "
+            f"(top-level keys: {sorted(td.keys())})"
+        )
+    return value
+
+
+def _in_env(transform: Transform) -> bool:
+    # Transform.container raises when the chain ends at a replay buffer, so walk it here
+    ref = transform.__dict__.get("_container")
+    while ref is not None:
+        container = ref() if callable(ref) and not isinstance(ref, torch.nn.Module) else ref
+        if isinstance(container, EnvBase):
+            return True
+        ref = container.__dict__.get("_container") if isinstance(container, Transform) else None
+    return False
+
+
+def _as_td(data) -> TensorDictBase:
+    if isinstance(data, TensorDictBase):
+        return data
+    if hasattr(data, "storage") and hasattr(data, "extend"):  # a replay buffer
+        return data[:]
+    raise TypeError(f"expected a TensorDict (or replay buffer) of steps, got {type(data).__name__}")
