@@ -240,15 +240,16 @@ class AlohaEnv(EnvBase):
                 self._render()
                 rendered = True
             obs["image"] = dict(self._frames)
-        success = stage >= MAX_STAGE
+        # one tensor for the per-step flags (a torch.tensor call per flag is a measurable cost)
+        flags = torch.tensor([stage >= MAX_STAGE, rendered, fault, False])
         return TensorDict(
             {
                 "observation": obs,
-                "stage": torch.tensor([stage]),
-                "success": torch.tensor([success]),
-                "rendered": torch.tensor([rendered]),
-                "fault": torch.tensor([fault]),
-                "skip_render": torch.zeros(1, dtype=torch.bool),
+                "stage": torch.full((1,), stage, dtype=torch.int64),
+                "success": flags[0:1],
+                "rendered": flags[1:2],
+                "fault": flags[2:3],
+                "skip_render": flags[3:4],
             },
             batch_size=[],
         )
@@ -327,10 +328,11 @@ class AlohaEnv(EnvBase):
         success = stage >= MAX_STAGE
         terminated = fault or (success and self.terminate_on_success)
         truncated = (not terminated) and self._step_count >= self.max_steps
-        out["reward"] = torch.tensor([float(stage)])
-        out["terminated"] = torch.tensor([terminated])
-        out["truncated"] = torch.tensor([truncated])
-        out["done"] = torch.tensor([terminated or truncated])
+        done = torch.tensor([terminated, truncated, terminated or truncated])
+        out["reward"] = torch.full((1,), float(stage))
+        out["terminated"] = done[0:1]
+        out["truncated"] = done[1:2]
+        out["done"] = done[2:3]
         return out
 
     # -- helpers for experts and tests -------------------------------------------------------------

@@ -58,17 +58,16 @@ class ContactSet:
     """The geom pairs in contact at one instant, queried by groups of geom ids (order-free)."""
 
     def __init__(self, physics):
-        ngeom = physics.model.ngeom
-        self._touch = np.zeros((ngeom, ngeom), dtype=bool)
         ncon = physics.data.ncon
-        if ncon:
-            geoms = physics.data.ptr.contact.geom[:ncon]
-            self._touch[geoms[:, 0], geoms[:, 1]] = True
-            self._touch[geoms[:, 1], geoms[:, 0]] = True
+        geoms = physics.data.ptr.contact.geom[:ncon].tolist() if ncon else []
+        self._pairs = {(a, b) if a < b else (b, a) for a, b in geoms}
 
     def touching(self, a: np.ndarray, b: np.ndarray) -> bool:
         """True if any geom of ``a`` touches any geom of ``b``."""
-        return bool(self._touch[np.ix_(a, b)].any())
+        pairs = self._pairs
+        if not pairs:
+            return False
+        return any(((i, j) if i < j else (j, i)) in pairs for i in a.tolist() for j in b.tolist())
 
 
 @dataclass(frozen=True)
