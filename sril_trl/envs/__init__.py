@@ -2,8 +2,8 @@
 
 Examples:
     >>> from sril_trl.envs import TASKS, make_env
-    >>> sorted(TASKS)[:2]
-    ['bimanual_insertion', 'transfer_cube']
+    >>> {"transfer_cube", "bimanual_insertion"} <= set(TASKS)
+    True
     >>> env = make_env("bimanual_insertion", obs="state", seed=1)
     >>> env.reset()["observation", "env_state"].shape
     torch.Size([14])

@@ -1,0 +1,59 @@
+"""``sril bench``: the paper's Table I side by side (record, train ACT and SRIL, evaluate four rows)."""
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+
+
+def _ints(text: str) -> list[int]:
+    return [int(v) for v in text.split(",") if v]
+
+
+def _strs(text: str) -> list[str]:
+    return [v for v in text.split(",") if v]
+
+
+def register(sub) -> None:
+    p = sub.add_parser("bench", help="Table I: ACT vs SRIL rows, trained and evaluated in one run")
+    p.add_argument("--name", default="bench", help="results go to <root>/<name>")
+    p.add_argument("--tasks", type=_strs, default=["transfer_cube"])
+    p.add_argument("--variants", type=_strs, default=["act_chunk", "act_te", "sril_no_sil", "sril"])
+    p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument("--train-seeds", type=_ints, default=[0])
+    p.add_argument("--demos", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per row")
+    p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--steps", type=int, default=2000, help="training steps per policy")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--chunk-size", type=int, default=100)
+    p.add_argument("--d-model", type=int, default=256)
+    p.add_argument("--policy", type=json.loads, default={}, help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\'')
+    p.add_argument("--spam", type=json.loads, default={}, help='JSON SPAMDownsample kwargs, e.g. \'{"fm": 5}\'')
+    p.add_argument("--offload", type=json.loads, default={}, help='JSON SRILOffload kwargs for the sril row')
+    p.add_argument("--task-offload", type=json.loads, default={},
+                   help='JSON per-task SRILOffload kwargs, e.g. \'{"transfer_cube": {"cot": 0.8}}\'')
+    p.add_argument("--root", default="benchmarks/results")
+    p.add_argument("--cache", default="runs/bench", help="datasets and checkpoints")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args):
+    from sril_trl.evaluation.bench import BenchConfig
+
+    return BenchConfig(
+        name=args.name, tasks=args.tasks, variants=args.variants, obs=args.obs, train_seeds=args.train_seeds,
+        demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, steps=args.steps,
+        batch_size=args.batch_size, lr=args.lr, chunk_size=args.chunk_size, d_model=args.d_model,
+        policy=args.policy, spam=args.spam, offload=args.offload, task_offload=args.task_offload,
+        root=args.root, cache=args.cache,
+    )
+
+
+def run(args) -> int:
+    from sril_trl.evaluation.bench import markdown_table, run_bench
+
+    summary = run_bench(config_from_args(args), command="sril " + shlex.join(sys.argv[1:]))
+    print(markdown_table(summary))
+    return 0

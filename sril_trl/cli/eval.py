@@ -1,0 +1,60 @@
+"""``sril eval``: seeded rollouts of a trained policy under one execution variant."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def add_offload_arguments(p) -> None:
+    g = p.add_argument_group("SRILOffload (defaults: the mode's presets)")
+    g.add_argument("--m", type=float, default=None, help="ensemble weight exponent, w_k = exp(-m k), k=0 newest")
+    g.add_argument("--cot", type=float, default=None, help="cognitive offloading threshold in (0, 1]")
+    g.add_argument("--mced", type=int, default=None, help="minimum predictions covering the next step")
+    g.add_argument("--mcod", type=int, default=None, help="maximum offloaded steps in a row")
+
+
+def offload_kwargs(args) -> dict:
+    return {k: getattr(args, k) for k in ("m", "cot", "mced", "mcod") if getattr(args, k) is not None}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a trained policy (success, stages, time, policy calls)")
+    p.add_argument("--run", required=True, help="run directory or checkpoint file")
+    p.add_argument("--task", required=True)
+    p.add_argument("--variant", choices=("act_chunk", "act_te", "sril"), default="sril")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=100_000, help="first episode seed")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--video", default=None, help="save the first episode as .mp4 or .gif")
+    p.add_argument("--out", default=None, help="JSON report path")
+    add_offload_arguments(p)
+    p.set_defaults(func=run)
+
+
+def format_summary(report: dict) -> str:
+    s = report["summary"]
+    lo, hi = s["success_ci95"]
+    stages = ", ".join(f"{k} {100 * v:.1f}%" for k, v in s["stage_rates"].items())
+    return (
+        f"{report['task']} / {report['variant']}: success {100 * s['success_rate']:.1f}% "
+        f"[95% CI {100 * lo:.1f}-{100 * hi:.1f}] over {s['episodes']} episodes ({stages}); on successes: "
+        f"{s['steps_mean']:.1f} steps, robot time {s['robot_time_s']:.2f} s, loop time {s['loop_time_s']:.2f} s, "
+        f"{s['policy_calls_mean']:.1f} policy calls, {s['rendered_frames_mean']:.1f} frames, wall {s['wall_s']:.2f} s"
+    )
+
+
+def run(args) -> int:
+    from sril_trl.evaluation import evaluate
+    from sril_trl.modules import load_policy
+
+    policy = load_policy(args.run, task=args.task)
+    report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
+                      max_steps=args.max_steps, video=args.video, **offload_kwargs(args))
+    report["checkpoint"] = str(args.run)
+    print(format_summary(report))
+    if args.out:
+        from sril_trl.data.demos import atomic_write_json
+
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(report, args.out)
+    return 0

@@ -1,0 +1,108 @@
+"""``sril train``: train a chunk policy (sril or act preset) on a recorded demo dataset.
+
+Examples:
+    >>> import argparse
+    >>> parser = argparse.ArgumentParser(prog="sril")
+    >>> register(parser.add_subparsers(dest="command"))
+    >>> args = parser.parse_args(["train", "--data", "demos", "--preset", "act", "--steps", "10"])
+    >>> config_from_args(args).preset, config_from_args(args).steps
+    ('act', 10)
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+
+from sril_trl.modules import CHECKPOINT_NAME
+
+logger = logging.getLogger(__name__)
+
+#: CLI dest -> make_policy kwarg (passed in TrainConfig.policy when given)
+_POLICY_ARGS = {
+    "nheads": "nheads", "enc_layers": "enc_layers", "dec_layers": "dec_layers", "ff_dim": "ff_dim",
+    "dropout": "dropout", "backbone": "backbone", "cameras": "cameras", "image_size": "image_size",
+    "kl_weight": "kl_weight", "pretrained_backbone": "pretrained_backbone",
+}
+#: CLI dest -> TrainConfig field
+_TRAIN_ARGS = ("data", "preset", "obs", "out", "steps", "batch_size", "lr", "lr_backbone", "weight_decay",
+               "grad_clip", "chunk_size", "d_model", "paper", "val_episodes", "val_samples", "eval_every",
+               "ckpt_every", "log_every", "seed", "task", "device")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train", help="train a chunk policy on demonstrations",
+        description="Train a chunking transformer policy (sril or act preset); writes RUN/checkpoint.pt, "
+                    "RUN/best.pt and RUN/log.json.",
+    )
+    p.add_argument("--data", help="dataset directory (sril record); with --resume default: the run's")
+    p.add_argument("--preset", choices=("sril", "act"), help="policy preset (default sril)")
+    p.add_argument("--obs", choices=("state", "pixels"), help="observation mode (default state)")
+    p.add_argument("--out", default="runs/train", help="run directory (default runs/train)")
+    p.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT_NAME}")
+    p.add_argument("--paper", action="store_true", default=None,
+                   help="paper sizes: pixels 480x640, resnet34, d_model 512, K=100")
+    p.add_argument("--steps", type=int, help="total optimizer steps (default 2000)")
+    p.add_argument("--batch-size", type=int, help="default 8")
+    p.add_argument("--lr", type=float, help="AdamW learning rate (default 1e-4)")
+    p.add_argument("--lr-backbone", type=float, help="backbone learning rate (default: --lr)")
+    p.add_argument("--weight-decay", type=float)
+    p.add_argument("--grad-clip", type=float, help="gradient-norm clip (default 10)")
+    p.add_argument("--chunk-size", type=int, help="K (default 100)")
+    p.add_argument("--d-model", type=int, help="transformer width (default 256)")
+    p.add_argument("--nheads", type=int)
+    p.add_argument("--enc-layers", type=int)
+    p.add_argument("--dec-layers", type=int)
+    p.add_argument("--ff-dim", type=int)
+    p.add_argument("--dropout", type=float)
+    p.add_argument("--backbone", choices=("resnet18", "resnet34"))
+    p.add_argument("--pretrained-backbone", help="local torchvision ResNet state dict (.pt)")
+    p.add_argument("--cameras", nargs="+", help="cameras (pixels; default: the dataset's)")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="backbone input size (default 120 160)")
+    p.add_argument("--kl-weight", type=float, help="act preset KL weight (default 10)")
+    p.add_argument("--val-episodes", type=int, help="held-out validation episodes (default 1)")
+    p.add_argument("--val-samples", type=int, help="max validation start steps (default 256)")
+    p.add_argument("--eval-every", type=int, help="validation period in steps (default 200)")
+    p.add_argument("--ckpt-every", type=int, help="checkpoint period in steps (default 500)")
+    p.add_argument("--log-every", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--task", help="task name saved with the policy (default: the dataset's)")
+    p.add_argument("--device", help="torch device (default cpu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace):
+    """The TrainConfig of parsed ``sril train`` arguments (on --resume: the run's, updated by the given flags)."""
+    from sril_trl.modules import load_checkpoint
+    from sril_trl.train import TrainConfig
+
+    base = {}
+    if args.resume:
+        try:
+            base = dict(load_checkpoint(f"{args.out}/{CHECKPOINT_NAME}").get("train_config", {}))
+        except FileNotFoundError:
+            base = {}
+        base = {k: v for k, v in base.items() if k in TrainConfig.__dataclass_fields__}
+        if isinstance(base.get("data"), str) and base["data"].startswith("<in-memory"):
+            base.pop("data")
+    given = {k: getattr(args, k) for k in _TRAIN_ARGS if getattr(args, k, None) is not None}
+    policy = dict(base.get("policy", {}))
+    policy.update({v: getattr(args, k) for k, v in _POLICY_ARGS.items() if getattr(args, k, None) is not None})
+    config = {**base, **given, "policy": policy, "resume": args.resume, "progress": not args.no_progress}
+    return TrainConfig(**config)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sril_trl.train import train
+
+    config = config_from_args(args)
+    if config.data is None:
+        raise SystemExit("sril train: --data DIR is required (unless --resume finds a run that names it)")
+    try:
+        path = train(config)
+    except (ValueError, KeyError, FileExistsError, FileNotFoundError) as err:
+        logger.error("sril train: %s", err.args[0] if err.args else err)
+        return 2
+    print(path)
+    return 0

@@ -1,0 +1,160 @@
+"""Seeded evaluation rollouts of a chunk policy through ``TransformedEnv(env, SRILOffload(...))``.
+
+Examples:
+    >>> from sril_trl.evaluation import evaluate
+    >>> from sril_trl.modules import make_policy
+    >>> policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1).eval()
+    >>> report = evaluate(policy, "transfer_cube", "act_chunk", episodes=1, max_steps=10, progress=False)
+    >>> report["summary"]["episodes"], report["episodes"][0]["control_steps"], report["episodes"][0]["policy_calls"]
+    (1, 10, 2)
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import TransformedEnv
+from tqdm.auto import tqdm
+
+from sril_trl import keys
+from sril_trl.envs import get_task, make_env
+from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
+from sril_trl.transforms.offload import SRILOffload, episode_totals
+
+__all__ = ["VARIANTS", "TimedPolicy", "make_eval_env", "run_episode", "evaluate"]
+
+logger = logging.getLogger(__name__)
+
+#: execution mode of SRILOffload for each evaluation variant
+VARIANTS = {"act_chunk": "act_chunk", "act_te": "act_te", "sril": "sril"}
+POLICY_TIME_KEY = ("timing", "policy_s")
+
+
+class TimedPolicy(TensorDictModuleBase):
+    """Runs ``policy`` without gradients and writes its wall time (s) to ``("timing", "policy_s")``."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys) + [POLICY_TIME_KEY]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        start = time.perf_counter()
+        with torch.no_grad():
+            out = self.policy(tensordict)
+        out.set(POLICY_TIME_KEY, torch.full((*out.batch_size, 1), time.perf_counter() - start))
+        return out
+
+
+def make_eval_env(policy, task: str, variant: str, *, max_steps: int | None = None,
+                  video_size: tuple[int, int] | None = None, **offload_kwargs) -> TransformedEnv:
+    """The policy's env (its observation config) wrapped in the variant's :class:`SRILOffload`."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
+    config = policy.config
+    obs, cameras, size = config["obs"], tuple(config["cameras"]), tuple(config["image_size"])
+    if video_size is not None and obs == "state":
+        # a state policy ignores the images: render them only for the video
+        obs, cameras, size = "pixels", ("top",), video_size
+    env = make_env(task, obs=obs, cameras=cameras, image_size=size, max_steps=max_steps)
+    return TransformedEnv(env, SRILOffload.from_policy(policy, mode=VARIANTS[variant], **offload_kwargs))
+
+
+def run_episode(env: TransformedEnv, policy: TimedPolicy, seed: int) -> tuple[EpisodeResult, TensorDictBase | None]:
+    """One seeded episode; a simulator or policy fault fails this episode only."""
+    env.set_seed(seed)
+    start = time.perf_counter()
+    try:
+        rollout = env.rollout(env.base_env.max_steps, policy=policy, break_when_any_done=True)
+    except Exception as err:  # noqa: BLE001 - one bad episode must not end the evaluation
+        logger.warning("episode seed %d failed: %s: %s", seed, type(err).__name__, err)
+        return EpisodeResult(seed, False, 0, 0, 0, 0, 0, time.perf_counter() - start, 0.0,
+                             fault=True, error=f"{type(err).__name__}: {err}"), None
+    wall = time.perf_counter() - start
+    totals = {k: int(v) for k, v in episode_totals(rollout).items()}
+    steps = rollout["next", "sril", "steps"].reshape(-1)
+    compute = rollout.get(POLICY_TIME_KEY).reshape(-1)
+    cor = rollout["next", "sril", "cor"].reshape(-1)
+    result = EpisodeResult(
+        seed=seed,
+        success=bool(rollout["next", keys.SUCCESS].any()),
+        max_stage=int(rollout["next", keys.STAGE].max()),
+        control_steps=totals["control_steps"],
+        policy_calls=totals["policy_calls"],
+        offloaded_steps=totals["offloaded_steps"],
+        rendered_frames=totals["rendered_frames"] + int(env.base_env.cameras != ()),
+        wall_s=wall,
+        loop_time_s=loop_time(compute.tolist(), steps.tolist()),
+        fault=bool(rollout["next", "fault"].any()),
+        cor_mean=float(cor.mean()),
+    )
+    return result, rollout
+
+
+def _save_video(rollout: TensorDictBase, path: Path, camera: str = "top") -> Path:
+    import imageio.v2 as imageio
+
+    frames = rollout["next", "observation", "image", camera]  # [T, 3, H, W], one per outer step
+    steps = rollout["next", "sril", "steps"].reshape(-1).tolist()
+    # repeat each frame for the control steps it stands for, so the video plays in robot time
+    video = [f.permute(1, 2, 0).numpy() for f, n in zip(frames, steps) for _ in range(int(n))]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, video, fps=int(round(1 / keys.DT)) if path.suffix == ".mp4" else 25)
+    return path
+
+
+def evaluate(
+    policy,
+    task: str,
+    variant: str,
+    *,
+    episodes: int = 50,
+    seed: int = 100_000,
+    max_steps: int | None = None,
+    video: str | Path | None = None,
+    progress: bool = True,
+    **offload_kwargs,
+) -> dict:
+    """Evaluate ``policy`` on ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``).
+
+    Returns ``{"task", "variant", "offload", "episodes": [per-episode dicts], "summary": {...}}``;
+    see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
+    episode as MP4/GIF (rendered from the ``top`` camera; offloaded steps repeat the last frame).
+    """
+    task_obj = get_task(task)
+    policy_task = getattr(policy, "task", None)
+    if policy_task is not None and policy_task != task:
+        raise ValueError(f"the policy was trained for task {policy_task!r}, not {task!r}")
+    video = Path(video) if video else None
+    env = make_eval_env(policy, task, variant, max_steps=max_steps,
+                        video_size=(240, 320) if video else None, **offload_kwargs)
+    timed = TimedPolicy(policy.eval())
+    results = []
+    bar = tqdm(range(episodes), desc=f"eval {task} {variant}", disable=not progress)
+    for i in bar:
+        result, rollout = run_episode(env, timed, seed + i)
+        results.append(result)
+        if video is not None and i == 0 and rollout is not None:
+            _save_video(rollout, video)
+        bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
+    offload = env.transform.config
+    env.close()
+    return {
+        "task": task,
+        "variant": variant,
+        "offload": offload,
+        "seeds": [seed, seed + episodes - 1],
+        "episodes": [r.to_dict() for r in results],
+        "summary": aggregate(results, task_obj.columns),
+    }
+
+
+def sweep_cot(policy, task: str, cots: Sequence[float], **kwargs) -> list[dict]:
+    """``evaluate(..., variant="sril", cot=c)`` for each COT (paper Fig. 5)."""
+    return [dict(cot=c, **evaluate(policy, task, "sril", cot=c, **kwargs)["summary"]) for c in cots]

@@ -1,0 +1,105 @@
+"""Policy checkpoints: atomic save, and ``load_policy(RUN or file)`` -> a ready ChunkPolicy in eval mode.
+
+A checkpoint is a ``torch.save``'d dict: ``format``, ``config`` (``make_policy`` kwargs),
+``state_dict``, ``stats`` (nested dict of tensors), ``task``, ``preset``, ``obs`` (``obs``,
+``cameras``, ``image_size``), plus what training adds (``step``, ``optimizer``, ``rng``,
+``train_config``, ``data_dir``). A run directory holds ``checkpoint.pt`` (latest) and ``best.pt``
+(lowest validation loss); it is written to a temporary file first, then renamed (``os.replace``),
+so a half-written checkpoint never replaces a good one.
+
+Examples:
+    >>> import tempfile, torch
+    >>> from sril_trl.modules import make_policy, load_policy, policy_checkpoint, save_checkpoint
+    >>> policy = make_policy("act", chunk_size=3, d_model=16, nheads=2, enc_layers=1, task="transfer_cube")
+    >>> path = save_checkpoint(policy_checkpoint(policy), tempfile.mkdtemp() + "/checkpoint.pt")
+    >>> load_policy(path, task="transfer_cube").training
+    False
+"""
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from sril_trl.modules.policy import ChunkPolicy, make_policy
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "policy_checkpoint", "save_checkpoint",
+           "load_checkpoint", "load_policy", "resolve_checkpoint"]
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = "sril_trl.chunk_policy/1"
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def policy_checkpoint(policy: ChunkPolicy, **extra) -> dict:
+    """The checkpoint dict of ``policy`` (``extra`` entries added as they are)."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "config": dict(policy.config),
+        "state_dict": {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+        "stats": policy.stats.cpu().to_dict(),
+        "task": policy.task,
+        "preset": policy.preset,
+        "obs": {"obs": policy.obs, "cameras": list(policy.config["cameras"]),
+                "image_size": list(policy.config["image_size"])},
+        **extra,
+    }
+
+
+def save_checkpoint(checkpoint: dict, path: str | Path) -> Path:
+    """Write ``checkpoint`` to ``path`` atomically (temporary file + ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(checkpoint, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file, or the ``checkpoint.pt`` of a run directory."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT_NAME
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no policy checkpoint at {str(path)!r} (expected a run dir with {CHECKPOINT_NAME} or a .pt file)"
+        )
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    path = resolve_checkpoint(path)
+    checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{str(path)!r} is not a sril_trl policy checkpoint (format {CHECKPOINT_FORMAT!r})")
+    return checkpoint
+
+
+def load_policy(path: str | Path, *, task: str | None = None, map_location="cpu") -> ChunkPolicy:
+    """Rebuild a trained policy from a run directory or checkpoint file, in eval mode.
+
+    Args:
+        path: a run directory (its ``checkpoint.pt``) or a checkpoint file (e.g. ``RUN/best.pt``).
+        task: when given, the checkpoint must have been trained for this task (a checkpoint with no
+            recorded task, e.g. trained on synthetic data, is accepted with a warning).
+        map_location: device of the returned policy.
+    """
+    checkpoint = load_checkpoint(path, map_location="cpu")
+    ckpt_task = checkpoint.get("task")
+    if task is not None and ckpt_task is not None and ckpt_task != task:
+        raise ValueError(
+            f"checkpoint {str(path)!r} was trained for task {ckpt_task!r}, not the requested task {task!r}"
+        )
+    if task is not None and ckpt_task is None:
+        logger.warning("checkpoint %s records no task; using it for task %r", path, task)
+    policy = make_policy(**checkpoint["config"], stats=TensorDict(checkpoint["stats"]))
+    policy.load_state_dict(checkpoint["state_dict"])
+    return policy.to(map_location).eval()
