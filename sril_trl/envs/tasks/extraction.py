@@ -24,6 +24,8 @@ from sril_trl.envs.tasks.props import PropBound, PropTask
 PEG_HALF_LENGTH = 0.06
 SOCKET_HALF_LENGTH = 0.06
 PIN_HALF_LENGTH = 0.04
+PEG_HALF_WIDTH = 0.01
+SOCKET_INNER_HALF = 0.018
 #: body z of the socket resting on its bottom wall, and of the peg lying on the socket's bottom wall
 SOCKET_REST_Z = 0.022
 PEG_IN_SOCKET_Z = 0.014
@@ -38,9 +40,11 @@ class BimanualExtraction(PropTask):
 
     1. the left gripper grasps the socket (both fingers touch a socket wall) and the right grasps the peg;
     2. both grasped and neither object touches the table;
-    3. the peg is out of the socket -- no peg-socket (or pin) contact and the centres more than
-       ``separation`` apart (0.125 m: no part of the peg can then be inside the tube) -- while both
-       are still grasped;
+    3. the peg is out of the socket -- no peg-socket (or pin) contact, and in the socket's frame the
+       peg's centre is more than ``axial_clear`` along the tube's axis (0.125 m = both half lengths
+       + 5 mm) or more than ``lateral_clear`` across it (0.03 m = half the tube's inner width + the
+       peg's half width + 2 mm), so no part of the peg can be in the tube -- while both are still
+       grasped;
     4. the peg is out of the socket as in 3, both objects touch the table and no robot geom touches
        either of them (released).
     """
@@ -54,8 +58,10 @@ class BimanualExtraction(PropTask):
     object_joints = ("red_peg_joint", "blue_socket_joint")
     columns = (("Grasp", 1), ("Extract", 3))
     max_steps = 400
-    #: centre distance (m) above which the peg is out of the socket: half lengths + 5 mm
-    separation = PEG_HALF_LENGTH + SOCKET_HALF_LENGTH + 0.005
+    #: peg-centre offsets (m, socket frame) beyond which the peg is out of the tube: along its axis
+    #: both half lengths + 5 mm; across it the tube's inner half width + the peg's half width + 2 mm
+    axial_clear = PEG_HALF_LENGTH + SOCKET_HALF_LENGTH + 0.005
+    lateral_clear = SOCKET_INNER_HALF + PEG_HALF_WIDTH + 0.002
     #: gap (m) between the peg's inner end and the pin at the start
     pin_gap = 0.002
 
@@ -69,11 +75,16 @@ class BimanualExtraction(PropTask):
         peg[2] = PEG_IN_SOCKET_Z
         return np.concatenate([peg, socket])
 
+    def peg_out(self, bound: PropBound, physics) -> bool:
+        """The peg's centre is clear of the socket's tube (pose test only)."""
+        data = physics.data
+        socket = bound.body("socket")
+        local = data.xmat[socket].reshape(3, 3).T @ (data.xpos[bound.body("peg")] - data.xpos[socket])
+        return bool(abs(local[0]) > self.axial_clear or np.abs(local[1:]).max() > self.lateral_clear)
+
     def stage(self, bound: PropBound, contacts: ContactSet, physics) -> int:
         peg, socket, table = bound.geoms("red_peg"), bound.geoms(*SOCKET_GEOMS, "pin"), bound.geoms("table")
-        xpos = physics.data.xpos
-        distance = np.linalg.norm(xpos[bound.body("peg")] - xpos[bound.body("socket")])
-        out = distance > self.separation and not contacts.touching(peg, socket)
+        out = self.peg_out(bound, physics) and not contacts.touching(peg, socket)
         peg_table, socket_table = contacts.touching(peg, table), contacts.touching(socket, table)
         if out and peg_table and socket_table and self.released(bound, contacts, peg, socket):
             return 4

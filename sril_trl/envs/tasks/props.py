@@ -3,7 +3,8 @@
 The scenes are gym-aloha's ViperX scenes with their objects replaced by props added through
 :class:`mujoco.MjSpec`: cubes like ACT's ``red_box`` and an open-top box made of five thin box geoms.
 Contact and inertia parameters copy ACT's objects (``condim`` 4, soft ``solref``/``solimp``, free-joint
-``frictionloss`` 0.01, diagonal inertia 0.002), so grasps behave as in ACT's two tasks.
+``frictionloss`` 0.01, diagonal inertia 0.002 whatever the mass, which damps the swinging of a pinched
+object), so grasps behave as in ACT's two tasks.
 
 Examples:
     >>> from sril_trl.envs.scene import compile_physics
@@ -20,6 +21,7 @@ Examples:
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -37,6 +39,7 @@ __all__ = [
     "add_open_box",
     "add_prop",
     "base_spec",
+    "start_mocap_poses",
 ]
 
 #: half edge of the cubes (ACT's red_box)
@@ -98,18 +101,17 @@ def add_cube(spec: mujoco.MjSpec, name: str, *, rgba: Sequence[float], half: flo
 
 @dataclass(frozen=True)
 class OpenBox:
-    """An open-top box: a floor and four walls, all ``thickness`` (half) thin, centred on the body origin.
+    """An open-top box: a square floor and four walls, every plate ``thickness`` (half) thin.
 
-    The body origin is the centre of the floor's bottom face... shifted so that the box rests on the
-    table at ``z = rest_z``: the floor's centre sits ``thickness`` above the body's lowest point.
-    Sizes are half sizes; ``inner`` is the half width of the free interior (the 0.02 cube fits with
-    ``inner - 0.02`` of play on each side).
+    The body origin is the floor's centre; the walls stand on the table beside the floor, so the box
+    rests on the table (z = 0) at body height :attr:`rest_z`. ``inner`` is the half width of the free
+    interior (the 0.02 cube has ``inner - 0.02`` of play on each side). Lengths in metres.
     """
 
-    inner: float = 0.035
+    inner: float = 0.04
     thickness: float = 0.003
     wall_height: float = 0.03
-    mass: float = 0.05
+    mass: float = 0.03
 
     @property
     def rest_z(self) -> float:
@@ -132,6 +134,7 @@ class OpenBox:
         return self.inner + 2 * self.thickness
 
     def geoms(self, name: str) -> list[tuple[str, tuple, tuple]]:
+        """``(geom name, pos, half sizes)`` of the five plates of a box body called ``name``."""
         t, inner, outer = self.thickness, self.inner, self.outer
         half_h = self.wall_height / 2
         zc = -t + half_h  # wall centre, the walls standing on the table next to the floor
@@ -145,15 +148,17 @@ class OpenBox:
         ]
 
     def geom_names(self, name: str) -> tuple[str, ...]:
+        """The five geom names of a box body called ``name``."""
         return tuple(g[0] for g in self.geoms(name))
 
     def contains(self, box_pos, box_mat, point, half: float = CUBE_HALF, tol: float = 0.005) -> bool:
-        """True if a cube of half edge ``half`` centred at ``point`` lies in the box's interior volume.
+        """True if a cube of half edge ``half`` centred at ``point`` lies in the box's interior.
 
-        ``box_pos``/``box_mat`` are the box body's world position and 3x3 rotation. The cube's centre
-        must be within the walls (with ``tol`` of slack for contact penetration), above the floor and
-        below the wall tops; and the box must be upright (its z axis within 30 degrees of vertical),
-        else nothing rests "inside" it.
+        ``box_pos``/``box_mat`` are the box body's world position and 3x3 rotation. In the box frame the
+        cube's centre must be within the walls (``inner - half``, with ``tol`` of slack for soft
+        contacts and a tilted cube), no lower than resting on the floor (less ``tol``) and no higher
+        than ``half / 2`` over the wall tops (most of the cube below them); and the box must be upright
+        (its z axis within 30 degrees of vertical), else nothing rests "inside" it.
         """
         box_mat = np.asarray(box_mat).reshape(3, 3)
         if box_mat[2, 2] < np.cos(np.deg2rad(30)):
@@ -163,13 +168,55 @@ class OpenBox:
         return bool(
             abs(local[0]) <= lateral
             and abs(local[1]) <= lateral
-            and self.floor_top + half - tol <= local[2] <= self.wall_top + half
+            and self.floor_top + half - tol <= local[2] <= self.wall_top + half / 2
         )
 
 
 def add_open_box(spec: mujoco.MjSpec, name: str, box: OpenBox, *, rgba=(0, 0, 1, 1)):
     """An open-top box prop (see :class:`OpenBox`); geoms ``name_floor`` and ``name_wall_{+-x,+-y}``."""
     return add_prop(spec, name, box.geoms(name), rgba=rgba, mass=box.mass)
+
+
+def start_mocap_poses() -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) mocap poses [7] whose welds hold the arms at ``START_ARM_POSE``.
+
+    gym-aloha's initial mocap poses are the grippers' start positions, not the mocap frames, so an
+    end-effector expert that returns to them ends about 0.7 rad away from the start pose in some
+    joints; returning to these poses brings the arms back to it. From the welds' relative poses
+    (``gripper = mocap * relpose``) and the forward kinematics of the start pose.
+
+    Examples:
+        >>> left, right = start_mocap_poses()
+        >>> left.round(3).tolist()[:3], right.round(3).tolist()[:3]
+        ([-0.183, 0.5, 0.307], [0.183, 0.5, 0.307])
+    """
+    left, right = _start_mocap_poses()
+    return left.copy(), right.copy()
+
+
+@functools.lru_cache(maxsize=1)
+def _start_mocap_poses() -> tuple[np.ndarray, np.ndarray]:
+    from sril_trl.envs.aloha import START_ARM_POSE
+    from sril_trl.envs.scene import load_spec
+
+    model = load_spec("bimanual_viperx_end_effector_transfer_cube.xml").compile()
+    data = mujoco.MjData(model)
+    data.qpos[: len(START_ARM_POSE)] = START_ARM_POSE
+    mujoco.mj_kinematics(model, data)
+    poses = []
+    for side in ("left", "right"):
+        mocap = model.body(f"mocap_{side}").id
+        eq = int(np.flatnonzero(model.eq_obj1id == mocap)[0])
+        rel_pos, rel_quat = model.eq_data[eq, 3:6], model.eq_data[eq, 6:10]
+        gripper = model.body(f"vx300s_{side}/gripper_link").id
+        inv_rel = np.zeros(4)
+        mujoco.mju_negQuat(inv_rel, rel_quat)
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, data.xquat[gripper], inv_rel)
+        offset = np.zeros(3)
+        mujoco.mju_rotVecQuat(offset, rel_pos, quat)
+        poses.append(np.concatenate([data.xpos[gripper] - offset, quat]))
+    return poses[0], poses[1]
 
 
 class PropBound(BoundTask):

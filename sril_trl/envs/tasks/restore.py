@@ -2,10 +2,14 @@
 
 * ``transfer_restore``: the right arm hands the cube to the left arm, which drops it into the box;
 * ``bimanual_restore``: the left arm lifts the box, the right arm puts the cube into it in the air,
-  the left arm puts the box back on the table and both arms go back to their start pose.
+  the box goes back on the table and both arms go back to their start pose.
 
-The box (:class:`~sril_trl.envs.tasks.props.OpenBox`, 8 cm inside, 3 cm walls, 0.05 kg) is made of
-five thin box geoms; the left gripper lifts it by pinching its front (-y) wall.
+The box (:class:`~sril_trl.envs.tasks.props.OpenBox`: 8 cm inside, 3 cm walls of 6 mm, 0.03 kg) is
+made of five thin box geoms. In ``bimanual_restore`` the left gripper lifts it by pinching its front
+wall; that pinch squeezes with only about 1 N per finger (the fingers close almost to their limit on a
+6 mm wall, against 4 N on the 4 cm cube), enough for the empty box but not reliably for box + cube
+(0.08 kg hanging 4 cm off the pinch). So the scripted expert keeps the cube in the right gripper,
+inside the box, until both arms have put the box down; the stage rules do not depend on that choice.
 
 Examples:
     >>> import numpy as np
@@ -18,14 +22,25 @@ Examples:
 """
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from sril_trl.envs.tasks.act_tasks import IDENTITY_QUAT, uniform_pose
-from sril_trl.envs.tasks.base import ContactSet, Waypoint, axis_angle_quat, register_task
-from sril_trl.envs.tasks.props import CUBE_HALF, OpenBox, PropBound, PropTask, add_cube, add_open_box
+from sril_trl.envs.tasks.base import ContactSet, Waypoint, axis_angle_quat, quat_mul, register_task
+from sril_trl.envs.tasks.props import (
+    CUBE_HALF,
+    OpenBox,
+    PropBound,
+    PropTask,
+    add_cube,
+    add_open_box,
+    start_mocap_poses,
+)
 
-BOX = OpenBox(inner=0.04, thickness=0.003, wall_height=0.03, mass=0.05)
+BOX = OpenBox(inner=0.04, thickness=0.003, wall_height=0.03, mass=0.03)  # the props default
 BOX_GEOMS = BOX.geom_names("blue_box")
+#: xy of the left arm's base (gym-aloha's vx300s_left body)
+LEFT_BASE = np.array([-0.469, 0.5])
 
 
 class _RestoreTask(PropTask):
@@ -75,7 +90,7 @@ class TransferRestore(_RestoreTask):
     name = "transfer_restore"
     paper_name = "Transfer and Restore"
     columns = (("Transfer", 3), ("Restore", 4))
-    max_steps = 460
+    max_steps = 500
 
     def sample_object_poses(self, rng):
         cube = uniform_pose(rng, (0.0, 0.2), (0.4, 0.6), CUBE_HALF)  # ACT's transfer-cube range
@@ -113,28 +128,29 @@ class TransferRestore(_RestoreTask):
         drop = np.array([box[0], box[1], self.box.rest_z + self.box.wall_top + CUBE_HALF + 0.015]) - hang
         left = [
             Waypoint(0, init_left[:3], init_left[3:], 0),  # sleep
-            Waypoint(100, meet + [-0.1, 0, -0.02], meet_left_quat, 1),  # approach meet position
-            Waypoint(260, meet + [0.02, 0, -0.02], meet_left_quat, 1),  # move to meet position
-            Waypoint(290, meet + [0.02, 0, -0.02], meet_left_quat, 0),  # close gripper
-            Waypoint(320, meet + [0.02, 0, -0.02], meet_left_quat, 0),  # hold while the right lets go
-            Waypoint(350, meet + [-0.1, 0, -0.02], meet_left_quat, 0),  # take the cube away
-            Waypoint(390, drop, IDENTITY_QUAT, 0),  # over the box, turning the wrist
-            Waypoint(405, drop, IDENTITY_QUAT, 0),  # settle
-            Waypoint(415, drop, IDENTITY_QUAT, 1),  # drop the cube
-            Waypoint(440, drop + [-0.1, 0, 0.1], IDENTITY_QUAT, 1),  # retreat
-            Waypoint(460, drop + [-0.1, 0, 0.1], IDENTITY_QUAT, 1),  # stay
+            Waypoint(120, meet + [-0.1, 0, -0.02], meet_left_quat, 1),  # approach meet position
+            Waypoint(270, meet + [-0.1, 0, -0.02], meet_left_quat, 1),  # wait for the cube to settle
+            Waypoint(310, meet + [0.02, 0, -0.02], meet_left_quat, 1),  # move to meet position
+            Waypoint(330, meet + [0.02, 0, -0.02], meet_left_quat, 0),  # close gripper
+            Waypoint(350, meet + [0.02, 0, -0.02], meet_left_quat, 0),  # hold while the right lets go
+            Waypoint(380, meet + [-0.1, 0, -0.02], meet_left_quat, 0),  # take the cube away
+            Waypoint(420, drop, IDENTITY_QUAT, 0),  # over the box, turning the wrist
+            Waypoint(435, drop, IDENTITY_QUAT, 0),  # settle
+            Waypoint(445, drop, IDENTITY_QUAT, 1),  # drop the cube
+            Waypoint(470, drop + [-0.1, 0, 0.1], IDENTITY_QUAT, 1),  # retreat
+            Waypoint(500, drop + [-0.1, 0, 0.1], IDENTITY_QUAT, 1),  # stay
         ]
         right = [
             Waypoint(0, init_right[:3], init_right[3:], 0),  # sleep
             Waypoint(90, cube + [0, 0, 0.11], pick_quat, 1),  # approach the cube
             Waypoint(130, cube + grasp, pick_quat, 1),  # go down
-            Waypoint(170, cube + grasp, pick_quat, 0),  # close gripper
-            Waypoint(200, meet + [0.05, 0, 0], pick_quat, 0),  # approach meet position
-            Waypoint(220, meet, pick_quat, 0),  # move to meet position
-            Waypoint(300, meet, pick_quat, 0),  # hold while the left gripper closes
-            Waypoint(315, meet, pick_quat, 1),  # open gripper
-            Waypoint(350, meet + [0.1, 0, 0], pick_quat, 1),  # move to the right
-            Waypoint(460, meet + [0.1, 0, 0], pick_quat, 1),  # stay
+            Waypoint(160, cube + grasp, pick_quat, 0),  # close gripper
+            Waypoint(190, cube + grasp + [0, 0, 0.1], pick_quat, 0),  # lift
+            Waypoint(250, meet, pick_quat, 0),  # move to meet position
+            Waypoint(335, meet, pick_quat, 0),  # hold while the left gripper closes
+            Waypoint(350, meet, pick_quat, 1),  # open gripper
+            Waypoint(380, meet + [0.1, 0, 0.02], pick_quat, 1),  # move to the right
+            Waypoint(500, meet + [0.1, 0, 0.02], pick_quat, 1),  # stay
         ]
         return left, right
 
@@ -158,17 +174,27 @@ class BimanualRestore(_RestoreTask):
     name = "bimanual_restore"
     paper_name = "Bimanual Restore"
     columns = (("Restore", 2), ("Homing", 4))
-    max_steps = 500
+    max_steps = 600
     #: tolerance (rad) on each arm joint for "back at the start pose"
     home_tol = 0.1
+    #: expert: how high the box is lifted, where along the front wall the left gripper pinches it and
+    #: where (x offset from the box centre) the cube goes in
+    lift_height = 0.08
+    wall_grasp_x = -0.02
+    cube_x = 0.012
 
     def sample_object_poses(self, rng):
         cube = uniform_pose(rng, (0.1, 0.2), (0.4, 0.6), CUBE_HALF)
-        box = uniform_pose(rng, (-0.2, -0.1), (0.45, 0.6), self.box.rest_z)
+        box = uniform_pose(rng, (-0.2, -0.1), (0.4, 0.6), self.box.rest_z)
+        # the box faces the left arm (turned about z towards the arm's base), so the left gripper
+        # pinches its front wall square-on with little forearm roll
+        yaw = np.degrees(np.arctan2(box[1] - LEFT_BASE[1], box[0] - LEFT_BASE[0]))
+        box[3:] = axis_angle_quat([0, 0, 1], yaw)
         return np.concatenate([cube, box])
 
     def homed(self, physics) -> bool:
-        from sril_trl.envs.aloha import START_ARM_POSE
+        """Every arm joint within ``home_tol`` of the start pose (fingers excluded)."""
+        from sril_trl.envs.aloha import START_ARM_POSE  # local: aloha imports the task registry
 
         qpos = physics.data.qpos
         arms = np.r_[qpos[0:6], qpos[8:14]]
@@ -184,7 +210,8 @@ class BimanualRestore(_RestoreTask):
         box_held = self.grasps(bound, contacts, "left", box)
         data = physics.data
         box_id = bound.body("blue_box")
-        cube_inside = self.box.contains(data.xpos[box_id], data.xmat[box_id], data.xpos[bound.body("red_cube")])
+        cube_pos = data.xpos[bound.body("red_cube")]
+        cube_inside = self.box.contains(data.xpos[box_id], data.xmat[box_id], cube_pos)
         if cube_inside and box_held and not box_table and not contacts.touching(cube, table):
             return 2
         return 1 if box_held and self.grasps(bound, contacts, "right", cube) else 0
@@ -192,40 +219,58 @@ class BimanualRestore(_RestoreTask):
     def expert_waypoints(self, init_left, init_right, object_poses):
         cube, box = object_poses[:3], object_poses[7:10]
         quat_right = axis_angle_quat([0, 1, 0], -60)
-        quat_left = axis_angle_quat([0, 1, 0], 60)
+        box_quat = object_poses[10:14]
+        box_mat = np.zeros(9)
+        mujoco.mju_quat2Mat(box_mat, box_quat)
+        box_mat = box_mat.reshape(3, 3)
+        # the left gripper points along the box's x axis, tilted down 60 degrees
+        quat_left = quat_mul(box_quat, axis_angle_quat([0, 1, 0], 60))
         up = np.array([0, 0, 0.1])
-        # the left gripper pinches the front (-y) wall at its middle, 2 cm under the wall top
-        wall = np.array([box[0], box[1] - self.box.inner - self.box.thickness, box[2] + self.box.wall_top - 0.0])
-        lift = np.array([0, 0, 0.12])
-        hold = wall + lift  # the wall's grasp point with the box held in the air
-        box_held = box + lift  # box body position while held
+        lift = np.array([0, 0, self.lift_height])
+        # it pinches the box's front (-y) wall 1 cm under its top, left of the middle
+        front_wall = -(self.box.inner + self.box.thickness)
+        wall = box + box_mat @ [self.wall_grasp_x, front_wall, self.box.wall_top - 0.01]
+        # the cube goes right of the box centre (clear of the left fingers), 5 mm over the floor
         cube_grasp = np.array([0, 0, 0.015])
-        # cube centre over the box floor, 5 mm of drop
-        cube_in = box_held + [0, 0, self.box.floor_top + CUBE_HALF + 0.005]
+        cube_in = box + box_mat @ [self.cube_x, 0, self.box.floor_top + CUBE_HALF + 0.005] + cube_grasp
+        # Homing: the start pose's wrist angle (-0.3) is on the other side of the wrist singularity
+        # (wrist angle 0) from the tilted grasps; crossing it with the forearm roll still wound up from
+        # a sideways reach ends on the flipped wrist branch (roll and rotate near +-2.5 rad). So each
+        # gripper first waits, tilted, straight in front of its arm's base until the roll unwinds.
+        home_left, home_right = start_mocap_poses()
+        tilt_left = axis_angle_quat([0, 1, 0], 60)
+        pre_home_left = np.array([-0.2, 0.5, 0.2])
+        pre_home_right = np.array([0.2, 0.5, 0.2])
         left = [
             Waypoint(0, init_left[:3], init_left[3:], 0),  # sleep
             Waypoint(100, wall + up, quat_left, 1),  # approach the box wall
             Waypoint(140, wall, quat_left, 1),  # go down
             Waypoint(170, wall, quat_left, 0),  # close gripper
-            Waypoint(210, hold, quat_left, 0),  # lift the box
-            Waypoint(330, hold, quat_left, 0),  # hold it while the cube goes in
-            Waypoint(370, wall + [0, 0, 0.003], quat_left, 0),  # put it back
+            Waypoint(210, wall + lift, quat_left, 0),  # lift the box
+            Waypoint(330, wall + lift, quat_left, 0),  # hold it while the cube goes in
+            Waypoint(370, wall + [0, 0, 0.003], quat_left, 0),  # put it back, with the right arm
             Waypoint(385, wall + [0, 0, 0.003], quat_left, 1),  # release
             Waypoint(410, wall + up, quat_left, 1),  # retreat
-            Waypoint(450, init_left[:3], init_left[3:], 0),  # home
-            Waypoint(500, init_left[:3], init_left[3:], 0),  # stay
+            Waypoint(440, pre_home_left, tilt_left, 1),  # in front of the arm's base
+            Waypoint(490, pre_home_left, tilt_left, 1),  # let the wrist unwind
+            Waypoint(540, home_left[:3], home_left[3:], 0),  # home
+            Waypoint(600, home_left[:3], home_left[3:], 0),  # stay
         ]
         right = [
             Waypoint(0, init_right[:3], init_right[3:], 0),  # sleep
             Waypoint(90, cube + up, quat_right, 1),  # approach the cube
             Waypoint(130, cube + cube_grasp, quat_right, 1),  # go down
             Waypoint(160, cube + cube_grasp, quat_right, 0),  # close gripper
-            Waypoint(200, cube + up + [0, 0, 0.1], quat_right, 0),  # lift
-            Waypoint(250, cube_in + cube_grasp + up, quat_right, 0),  # over the box
-            Waypoint(290, cube_in + cube_grasp, quat_right, 0),  # lower into the box
-            Waypoint(305, cube_in + cube_grasp, quat_right, 1),  # release
-            Waypoint(335, cube_in + cube_grasp + up, quat_right, 1),  # retreat
-            Waypoint(420, init_right[:3], init_right[3:], 0),  # home
-            Waypoint(500, init_right[:3], init_right[3:], 0),  # stay
+            Waypoint(200, cube + cube_grasp + lift + up, quat_right, 0),  # lift
+            Waypoint(250, cube_in + lift + up, quat_right, 0),  # over the held box
+            Waypoint(290, cube_in + lift, quat_right, 0),  # lower the cube into the box
+            Waypoint(330, cube_in + lift, quat_right, 0),  # hold it there
+            Waypoint(370, cube_in + [0, 0, 0.003], quat_right, 0),  # put the box back, with the left arm
+            Waypoint(385, cube_in + [0, 0, 0.003], quat_right, 1),  # release
+            Waypoint(410, cube_in + up, quat_right, 1),  # retreat
+            Waypoint(440, pre_home_right, quat_right, 1),  # in front of the arm's base
+            Waypoint(490, pre_home_right, quat_right, 1),  # let the wrist unwind
+            Waypoint(540, home_right[:3], home_right[3:], 0),  # home
+            Waypoint(600, home_right[:3], home_right[3:], 0),  # stay
         ]
         return left, right
