@@ -21,7 +21,7 @@ demo: $(STAMP)
 	$(BIN)/sril demo --out runs/demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests sril_trl --doctest-modules
 
 clean:
 	rm -rf $(VENV) runs

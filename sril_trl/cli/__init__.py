@@ -22,6 +22,11 @@ SUBCOMMANDS = ("record", "downsample", "train", "eval", "bench", "sweep_cot", "d
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sril", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch intra-op threads (default 1: small policies gain little from more, and two "
+        "processes with several OpenMP threads each on 2 cores slow each other down ~10x)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for name in SUBCOMMANDS:
         try:
@@ -40,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",
     )
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
     return int(args.func(args) or 0)
 
 

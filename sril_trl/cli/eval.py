@@ -32,7 +32,7 @@ def register(sub) -> None:
 
 
 def format_summary(report: dict) -> str:
-    s = report["summary"]
+    s = {k: (float("nan") if v is None else v) for k, v in report["summary"].items()}
     lo, hi = s["success_ci95"]
     stages = ", ".join(f"{k} {100 * v:.1f}%" for k, v in s["stage_rates"].items())
     return (

@@ -31,8 +31,11 @@ def plot_sweep(points: list[dict], path: Path, title: str) -> Path:
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1.05)
     ax2 = ax.twinx()
-    ax2.plot(cots, [p["loop_time_s"] for p in points], "s--", color="tab:blue", label="loop time (s)")
-    ax2.plot(cots, [p["robot_time_s"] for p in points], "^:", color="tab:orange", label="robot time (s)")
+    def times(key):
+        return [float("nan") if p[key] is None else p[key] for p in points]
+
+    ax2.plot(cots, times("loop_time_s"), "s--", color="tab:blue", label="loop time (s)")
+    ax2.plot(cots, times("robot_time_s"), "^:", color="tab:orange", label="robot time (s)")
     ax2.set_ylabel("time to success (s)")
     fig.legend(loc="lower right", fontsize=8)
     ax.set_title(title)
@@ -60,6 +63,7 @@ def run(args) -> int:
     print("| COT | success | steps | robot time (s) | loop time (s) | policy calls |")
     print("|---:|---:|---:|---:|---:|---:|")
     for p in points:
+        p = {k: (float("nan") if v is None else v) for k, v in p.items()}
         print(f"| {p['cot']} | {100 * p['success_rate']:.0f}% | {p['steps_mean']:.0f} | {p['robot_time_s']:.2f} | "
               f"{p['loop_time_s']:.2f} | {p['policy_calls_mean']:.0f} |")
     return 0

@@ -149,9 +149,9 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
                     atomic_write_json(report, result_file)
                 rows.append({"task": task, "variant": variant, "train_seed": seed,
                              "offload": report["offload"], **report["summary"]})
-                logger.info("%s %s seed %d: success %.0f%%, %.1f steps, %.1f calls", task, variant, seed,
-                            100 * report["summary"]["success_rate"], report["summary"]["steps_mean"],
-                            report["summary"]["policy_calls_mean"])
+                logger.info("%s %s seed %d: success %.0f%%, steps %s, calls %s", task, variant, seed,
+                            100 * report["summary"]["success_rate"], _num(report["summary"]["steps_mean"], "{:.1f}"),
+                            _num(report["summary"]["policy_calls_mean"], "{:.1f}"))
     summary = {
         "command": command,
         "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
@@ -169,8 +169,8 @@ def _mean_over_seeds(rows: list[dict], task: str, variant: str) -> dict | None:
     out = {}
     for key in ("success_rate", "steps_mean", "robot_time_s", "loop_time_s", "wall_s", "policy_calls_mean",
                 "rendered_frames_mean"):
-        values = [r[key] for r in picked if r[key] == r[key]]  # drop NaN (no success)
-        out[key] = sum(values) / len(values) if values else float("nan")
+        values = [r[key] for r in picked if _defined(r[key])]  # None: no success in that run
+        out[key] = sum(values) / len(values) if values else None
     out["stage_rates"] = {
         col: sum(r["stage_rates"][col] for r in picked) / len(picked) for col in picked[0]["stage_rates"]
     }
@@ -179,12 +179,16 @@ def _mean_over_seeds(rows: list[dict], task: str, variant: str) -> dict | None:
     return out
 
 
-def _pct(x: float) -> str:
-    return "-" if x != x else f"{100 * x:.1f}%"
+def _defined(x) -> bool:
+    return x is not None and x == x
 
 
-def _num(x: float, fmt: str = "{:.2f}") -> str:
-    return "-" if x != x else fmt.format(x)
+def _pct(x) -> str:
+    return f"{100 * x:.1f}%" if _defined(x) else "-"
+
+
+def _num(x, fmt: str = "{:.2f}") -> str:
+    return fmt.format(x) if _defined(x) else "-"
 
 
 def markdown_table(summary: dict) -> str:
@@ -208,7 +212,7 @@ def markdown_table(summary: dict) -> str:
             if m is None:
                 continue
             speed = "-"
-            if ref is not None and m["loop_time_s"] == m["loop_time_s"] and ref["loop_time_s"] == ref["loop_time_s"]:
+            if ref is not None and all(_defined(x) for x in (m["loop_time_s"], ref["loop_time_s"])):
                 speed = f"{ref['loop_time_s'] / m['loop_time_s']:.2f}x / {ref['robot_time_s'] / m['robot_time_s']:.2f}x"
             lines.append(
                 f"| {ROW_NAMES.get(variant, variant)} | {_pct(m['stage_rates'][cols[0]])} | "
@@ -248,8 +252,8 @@ def _plot(summary: dict, path: Path) -> None:
     for j, variant in enumerate(variants):
         ms = [_mean_over_seeds(rows, t, variant) or {} for t in tasks]
         xs = [i + j * width for i in range(len(tasks))]
-        axes[0].bar(xs, [m.get("success_rate", 0) for m in ms], width, label=ROW_NAMES.get(variant, variant))
-        axes[1].bar(xs, [m.get("loop_time_s", 0) for m in ms], width)
+        axes[0].bar(xs, [m.get("success_rate") or 0 for m in ms], width, label=ROW_NAMES.get(variant, variant))
+        axes[1].bar(xs, [m.get("loop_time_s") or 0 for m in ms], width)
     for ax, title in zip(axes, ("success rate", "loop time to success (s)")):
         ax.set_xticks([i + 0.4 - width / 2 for i in range(len(tasks))], tasks)
         ax.set_title(title)

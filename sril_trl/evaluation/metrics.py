@@ -75,13 +75,17 @@ class EpisodeResult:
         return d
 
 
-def _mean(values) -> float:
+def _mean(values) -> float | None:
+    """Mean of the defined values; None (JSON null) when there are none (e.g. no success)."""
     values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
-    return float(np.mean(values)) if values else float("nan")
+    return float(np.mean(values)) if values else None
 
 
 def aggregate(results: Sequence[EpisodeResult], columns: Sequence[tuple[str, int]]) -> dict:
-    """Stage-column rates and success (with a 95% interval) over all episodes; costs over successes."""
+    """Stage-column rates and success (with a 95% interval) over all episodes; costs over successes.
+
+    Costs are None when no episode succeeded.
+    """
     n = len(results)
     wins = [r for r in results if r.success]
     stages = np.array([r.max_stage for r in results])
@@ -89,9 +93,9 @@ def aggregate(results: Sequence[EpisodeResult], columns: Sequence[tuple[str, int
     return {
         "episodes": n,
         "successes": len(wins),
-        "success_rate": len(wins) / n if n else float("nan"),
-        "success_ci95": [lo, hi],
-        "stage_rates": {name: float(np.mean(stages >= low)) if n else float("nan") for name, low in columns},
+        "success_rate": len(wins) / n if n else None,
+        "success_ci95": [lo, hi] if n else None,
+        "stage_rates": {name: float(np.mean(stages >= low)) if n else None for name, low in columns},
         "steps_mean": _mean([r.control_steps for r in wins]),
         "robot_time_s": _mean([r.robot_time_s for r in wins]),
         "loop_time_s": _mean([r.loop_time_s for r in wins]),

@@ -1,0 +1,37 @@
+"""``sril demo``: the README's main command, a small Table I on transfer cube in minutes on a CPU.
+
+Records a few scripted transfer-cube demos, trains small state-obs ACT (raw demos) and SRIL (SPAM
+demos) policies, evaluates the four rows and prints the side-by-side table. It is ``sril bench`` with
+small settings; everything is cached under ``--out``, so a second run only prints.
+"""
+from __future__ import annotations
+
+import shlex
+import sys
+
+#: small settings that train in a few minutes each on 2 CPU cores
+DEMO_POLICY = {"nheads": 4, "enc_layers": 2}
+
+
+def register(sub) -> None:
+    p = sub.add_parser("demo", help="record, train small ACT and SRIL policies, print the Table I rows")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--task", default="transfer_cube")
+    p.add_argument("--demos", type=int, default=20)
+    p.add_argument("--steps", type=int, default=1500, help="training steps per policy")
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per row")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from sril_trl.evaluation.bench import BenchConfig, markdown_table, run_bench
+
+    cfg = BenchConfig(
+        name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps,
+        batch_size=32, lr=3e-4, chunk_size=100, d_model=128, policy=dict(DEMO_POLICY),
+        root=args.out, cache=args.out,
+    )
+    summary = run_bench(cfg, command="sril " + shlex.join(sys.argv[1:]))
+    print(markdown_table(summary))
+    print(f"results: {cfg.out}/summary.json, {cfg.out}/table.md")
+    return 0

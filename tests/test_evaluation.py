@@ -1,0 +1,119 @@
+"""Evaluation metrics, the eval loop and a tiny end-to-end Table I bench."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from sril_trl.envs import TASKS
+from sril_trl.evaluation import EpisodeResult, aggregate, evaluate, loop_time, wilson_interval
+from sril_trl.evaluation.bench import ROWS, BenchConfig, markdown_table, run_bench
+from sril_trl.modules import make_policy
+
+
+def test_loop_time_waits_for_slow_inference_only():
+    # 3 outer steps: 5 ms call (1 step), 50 ms call + 4 offloaded steps, 30 ms call (1 step)
+    assert loop_time([0.005, 0.05, 0.03], [1, 5, 1], dt=0.02) == pytest.approx(0.02 + (0.05 + 4 * 0.02) + 0.03)
+    with pytest.raises(ValueError, match="same length"):
+        loop_time([0.1], [1, 2])
+    with pytest.raises(ValueError, match="at least one control step"):
+        loop_time([0.1], [0])
+
+
+def test_wilson_interval_against_hand_values():
+    # p = 0.5, n = 10: centre 0.5, half = 1.96 * sqrt(0.025 + 0.009604) / 1.38416
+    half = 1.96 * math.sqrt(0.25 / 10 + 1.96**2 / 400) / (1 + 1.96**2 / 10)
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.5 - half) and hi == pytest.approx(0.5 + half)
+    assert wilson_interval(0, 20)[0] == 0.0 and wilson_interval(20, 20)[1] == 1.0
+    assert all(math.isnan(x) for x in wilson_interval(0, 0))
+
+
+def _result(seed, success, stage, steps=100, calls=100, loop=2.0):
+    return EpisodeResult(seed, success, stage, steps, calls, steps - calls, calls, 1.0, loop)
+
+
+def test_aggregate_stage_columns_and_costs_over_successes():
+    results = [_result(0, True, 4, steps=200, calls=50, loop=4.0), _result(1, False, 2, steps=400),
+               _result(2, False, 1), _result(3, True, 4, steps=100, calls=30, loop=2.0)]
+    s = aggregate(results, TASKS["transfer_cube"].columns)
+    assert s["stage_rates"] == {"Lift": 0.75, "Transfer": 0.5}
+    assert s["success_rate"] == 0.5 and s["successes"] == 2
+    assert s["steps_mean"] == 150 and s["robot_time_s"] == pytest.approx(3.0)
+    assert s["loop_time_s"] == 3.0 and s["policy_calls_mean"] == 40
+    nothing = aggregate([_result(0, False, 0)], TASKS["transfer_cube"].columns)
+    assert nothing["steps_mean"] is None and nothing["success_rate"] == 0.0
+
+
+def tiny_policy(preset="act"):
+    return make_policy(preset, chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="transfer_cube").eval()
+
+
+def test_evaluate_counts_calls_per_variant():
+    policy = tiny_policy()
+    chunk = evaluate(policy, "transfer_cube", "act_chunk", episodes=2, max_steps=12, progress=False)
+    te = evaluate(policy, "transfer_cube", "act_te", episodes=1, max_steps=12, progress=False)
+    never = evaluate(policy, "transfer_cube", "sril", episodes=1, max_steps=12, progress=False, cot=1.0)
+    for report, calls in ((chunk, 3), (te, 12), (never, 12)):  # act_chunk: ceil(12 / 5) calls
+        ep = report["episodes"][0]
+        assert ep["control_steps"] == 12 and ep["policy_calls"] == calls
+        assert ep["loop_time_s"] >= 12 * 0.02 - 1e-9
+    assert chunk["seeds"] == [100_000, 100_001]
+    assert [e["seed"] for e in chunk["episodes"]] == [100_000, 100_001]
+    # the same policy, seeds and steps: sril that never offloads executes exactly act_te's actions
+    assert never["episodes"][0]["max_stage"] == te["episodes"][0]["max_stage"]
+
+
+def test_evaluate_refuses_a_policy_of_another_task():
+    policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="bimanual_insertion")
+    with pytest.raises(ValueError, match="trained for task 'bimanual_insertion', not 'transfer_cube'"):
+        evaluate(policy, "transfer_cube", "act_te", episodes=1, progress=False)
+    with pytest.raises(ValueError, match="unknown variant"):
+        evaluate(tiny_policy(), "transfer_cube", "fast", episodes=1, progress=False)
+
+
+def test_a_failing_episode_does_not_end_the_evaluation(monkeypatch):
+    policy = tiny_policy()
+    calls = {"n": 0}
+    forward = type(policy).forward
+
+    def flaky(self, td, *args, **kwargs):
+        calls["n"] += 1
+        out = forward(self, td, *args, **kwargs)
+        if calls["n"] == 1:  # the first episode's first call returns NaN actions
+            out["vla_action", "chunk"] = torch.full_like(out["vla_action", "chunk"], float("nan"))
+        return out
+
+    monkeypatch.setattr(type(policy), "forward", flaky)
+    report = evaluate(policy, "transfer_cube", "act_chunk", episodes=2, max_steps=10, progress=False)
+    first, second = report["episodes"]
+    assert first["fault"] and not first["success"] and "contains NaN/inf" in first["error"]
+    assert second["error"] is None and second["control_steps"] == 10
+    assert report["summary"]["errors"] == 1
+
+
+def test_tiny_bench_writes_the_schema(tmp_path):
+    cfg = BenchConfig(name="tiny", tasks=["transfer_cube"], train_seeds=[0], demos=2, episodes=2, steps=3,
+                      batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+                      root=str(tmp_path / "results"), cache=str(tmp_path / "cache"),
+                      task_offload={"transfer_cube": {"cot": 0.5}})
+    summary = run_bench(cfg, command="sril bench --name tiny")
+    out = tmp_path / "results" / "tiny"
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["command"] == "sril bench --name tiny" and on_disk["rows"] == json.loads(json.dumps(summary["rows"]))
+    assert [r["variant"] for r in on_disk["rows"]] == list(ROWS)
+    for row in on_disk["rows"]:
+        for key in ("task", "variant", "train_seed", "episodes", "success_rate", "stage_rates", "steps_mean",
+                    "robot_time_s", "loop_time_s", "wall_s", "policy_calls_mean"):
+            assert key in row, key
+        assert set(row["stage_rates"]) == {"Lift", "Transfer"} and row["episodes"] == 2
+    assert on_disk["rows"][-1]["offload"]["cot"] == 0.5  # the per-task offload settings reach the sril row
+    table = (out / "table.md").read_text()
+    assert "| ACT (No Integration) |" in table and "| SRIL |" in table
+    assert table.count("\n| ") >= 5 and (out / "speed.png").exists()
+    # resumable: a second run reuses every cached result
+    again = run_bench(cfg, command="sril bench --name tiny")
+    assert json.loads(json.dumps(again["rows"])) == on_disk["rows"]
+    assert "### transfer_cube" in markdown_table(again)
