@@ -122,3 +122,21 @@ def test_import_of_a_file_written_by_act(tmp_path):
     assert td["observation", "image", "top"].shape == (5, 3, 4, 6)
     assert torch.equal(td["next", "observation", "qpos"][:-1], td["observation", "qpos"][1:])
     assert td["next", "done"][:, 0].tolist() == [False] * 4 + [True]
+
+
+def test_resimulated_spam_demos_observe_the_compressed_motion():
+    from sril_trl.data.resimulate import resimulate_demos
+    from sril_trl.transforms import SPAMDownsample
+
+    demo, _ = run_expert("transfer_cube", 0)
+    fast = SPAMDownsample(mode="episode", fm=5.0).downsample(demo)
+    broken = fast.clone().set("episode", torch.ones(fast.shape[0], dtype=torch.long))
+    broken["action"][:, 7:] = broken["action"][0, 7:]  # the right arm never moves: no grasp
+    data, report = resimulate_demos(torch.cat([fast, broken], 0), "transfer_cube")
+    assert report == {"kept": 1, "failed_episodes": [1], "episodes": 2}
+    assert torch.equal(data["action"], fast["action"]) and data["episode"].unique().tolist() == [0]
+    # same targets, but the joints now lag the faster motion: the observations differ from the recording
+    lag_sim = (data["action"] - data["observation", "qpos"]).abs().mean()
+    lag_rec = (fast["action"] - fast["observation", "qpos"]).abs().mean()
+    assert lag_sim > lag_rec
+    assert torch.equal(data["next", "observation", "qpos"][:-1], data["observation", "qpos"][1:])

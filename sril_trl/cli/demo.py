@@ -9,8 +9,8 @@ from __future__ import annotations
 import shlex
 import sys
 
-#: small settings that train in a few minutes each on 2 CPU cores
-DEMO_POLICY = {"nheads": 4, "enc_layers": 2}
+#: small settings that train in a few minutes each on 2 CPU cores (the benchmark's CPU config)
+DEMO_POLICY = {"nheads": 4, "enc_layers": 2, "ff_dim": 256}
 
 
 def register(sub) -> None:
@@ -18,7 +18,7 @@ def register(sub) -> None:
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--task", default="transfer_cube")
     p.add_argument("--demos", type=int, default=20)
-    p.add_argument("--steps", type=int, default=1500, help="training steps per policy")
+    p.add_argument("--steps", type=int, default=2000, help="training steps per policy")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per row")
     p.set_defaults(func=run)
 
@@ -28,7 +28,7 @@ def run(args) -> int:
 
     cfg = BenchConfig(
         name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps,
-        batch_size=32, lr=3e-4, chunk_size=100, d_model=128, policy=dict(DEMO_POLICY),
+        batch_size=16, lr=3e-4, chunk_size=50, d_model=128, policy=dict(DEMO_POLICY),
         root=args.out, cache=args.out,
     )
     summary = run_bench(cfg, command="sril " + shlex.join(sys.argv[1:]))

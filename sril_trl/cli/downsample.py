@@ -83,14 +83,22 @@ def register(subparsers) -> None:
     parser.add_argument("--plot", type=Path, default=None,
                         help="save a Fig.2-style PNG of the first episode's profile here")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--resimulate", action="store_true",
+                        help="replay the kept targets in the simulator and train on what it observes "
+                        "(drops episodes that no longer succeed)")
     add_spam_arguments(parser)
     parser.set_defaults(func=run)
 
 
 def downsample_dataset(
-    data_dir: Path, out: Path, spam: SPAMDownsample, *, plot: Path | None = None, overwrite: bool = False
+    data_dir: Path, out: Path, spam: SPAMDownsample, *, plot: Path | None = None, overwrite: bool = False,
+    resimulate: bool = False,
 ) -> dict:
-    """Fit ``spam`` on the dataset ``data_dir``, write the downsampled dataset ``out``; the summary."""
+    """Fit ``spam`` on the dataset ``data_dir``, write the downsampled dataset ``out``; the summary.
+
+    ``resimulate``: replace each downsampled episode by the simulator's replay of its kept targets
+    (:func:`sril_trl.data.resimulate.resimulate_demos`), dropping those that no longer succeed.
+    """
     from sril_trl.data import load_demos, load_meta, save_demos
 
     if Path(out).resolve() == Path(data_dir).resolve():
@@ -107,7 +115,17 @@ def downsample_dataset(
                 summary["original"], 100 * summary["kept_ratio"], len(summary["episodes"]))
     meta["spam"] = {"params": spam.params(), **summary}
     meta["source"] = str(data_dir)
-    save_demos(spam.downsample(data), out, meta, overwrite=overwrite)
+    downsampled = spam.downsample(data)
+    if resimulate:
+        from sril_trl.data.resimulate import resimulate_demos
+
+        downsampled, report = resimulate_demos(
+            downsampled, meta["task"], obs=meta.get("obs", "state"), cameras=meta.get("cameras") or ("top",),
+            image_size=tuple(meta.get("image_size", (480, 640))), progress=True,
+        )
+        meta["spam"]["resimulated"] = report
+        logger.info("resimulated: %d / %d downsampled episodes still succeed", report["kept"], report["episodes"])
+    save_demos(downsampled, out, meta, overwrite=overwrite)
     logger.info("wrote %s", out)
     if plot is not None and summary["episodes"]:
         first = summary["episodes"][0]["episode"]
@@ -122,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
         spam = spam_from_args(args)
     except ValueError as err:
         raise SystemExit(f"sril downsample: {err}") from None
-    summary = downsample_dataset(args.data, args.out, spam, plot=args.plot, overwrite=args.overwrite)
+    summary = downsample_dataset(args.data, args.out, spam, plot=args.plot, overwrite=args.overwrite,
+                                 resimulate=args.resimulate)
     print(f"{args.out}: kept {summary['kept']} / {summary['original']} steps "
           f"({100 * summary['kept_ratio']:.1f}%) of {len(summary['episodes'])} episodes")
     return 0

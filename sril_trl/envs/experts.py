@@ -26,7 +26,7 @@ from sril_trl.envs.aloha import INIT_MOCAP_LEFT, INIT_MOCAP_RIGHT, AlohaEnv
 from sril_trl.envs.tasks import get_task
 from sril_trl.envs.tasks.base import MAX_STAGE, interpolate_waypoints
 
-__all__ = ["ee_trajectory", "ee_rollout", "replay_joint_trajectory", "run_expert"]
+__all__ = ["ee_trajectory", "ee_rollout", "replay_joint_trajectory", "replay_demonstration", "run_expert"]
 
 logger = logging.getLogger(__name__)
 
@@ -117,15 +117,31 @@ def run_expert(
         ``success`` is True when the replay reached stage 4.
     """
     joint_traj, poses, ee_stage = ee_rollout(task, seed, max_steps=max_steps)
+    if ee_stage < MAX_STAGE:
+        logger.debug("%s seed %d: the end-effector rollout itself failed (stage %d)", task, seed, ee_stage)
+    return replay_demonstration(
+        task, joint_traj, poses, obs=obs, cameras=cameras, image_size=image_size, episode=episode
+    )
+
+
+def replay_demonstration(
+    task: str,
+    joint_traj: np.ndarray,
+    object_poses: np.ndarray,
+    *,
+    obs: str = "state",
+    cameras: Sequence[str] = ("top",),
+    image_size: tuple[int, int] = (480, 640),
+    episode: int = 0,
+) -> tuple[TensorDict, bool]:
+    """Replay joint targets and return them as a demonstration: (episode, reached stage 4)."""
     rollout = replay_joint_trajectory(
-        task, joint_traj, poses, obs=obs, cameras=cameras, image_size=image_size
+        task, joint_traj, object_poses, obs=obs, cameras=cameras, image_size=image_size
     )
     n = rollout.shape[0]
     success = bool((rollout["next", "stage"] >= MAX_STAGE).any()) and not bool(
         rollout["next", "fault"].any()
     )
-    if ee_stage < MAX_STAGE:
-        logger.debug("%s seed %d: the end-effector rollout itself failed (stage %d)", task, seed, ee_stage)
     qvel = (rollout["action"].double() - rollout[keys.LAST_ACTION].double()) / keys.DT
     rollout[keys.ACTION_QVEL] = qvel.float()
     rollout[keys.EPISODE] = torch.full((n,), episode, dtype=torch.int64)

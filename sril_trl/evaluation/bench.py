@@ -64,6 +64,7 @@ class BenchConfig:
     d_model: int = 256
     policy: dict = field(default_factory=dict)
     spam: dict = field(default_factory=dict)
+    resimulate: bool = False
     offload: dict = field(default_factory=dict)
     task_offload: dict = field(default_factory=dict)
     root: str = "benchmarks/results"
@@ -87,12 +88,13 @@ def _dataset(cfg: BenchConfig, task: str) -> tuple[Path, Path]:
     from sril_trl.transforms import SPAMDownsample
 
     raw = cfg.work / "data" / task
-    spam = cfg.work / "data" / f"{task}_spam"
+    spam = cfg.work / "data" / (f"{task}_spam_sim" if cfg.resimulate else f"{task}_spam")
     if not (raw / "meta.json").exists():
         record_demos(task, cfg.demos, raw, obs=cfg.obs, cameras=cfg.cameras,
                      image_size=tuple(cfg.image_size), seed=cfg.demo_seed)
     if not (spam / "meta.json").exists():
-        downsample_dataset(raw, spam, SPAMDownsample(**cfg.spam), plot=cfg.out / f"spam_{task}.png")
+        downsample_dataset(raw, spam, SPAMDownsample(**cfg.spam), plot=cfg.out / f"spam_{task}.png",
+                           resimulate=cfg.resimulate)
     return raw, spam
 
 
