@@ -2,12 +2,15 @@
 
 Three configurations: ``state`` (no images, d_model 256, K 100), ``cpu-pixels`` (one 120x160 camera,
 ResNet18, d_model 256, K 100) and ``paper`` (one 480x640 camera, ResNet34, d_model 512, K 100), for
-each preset. Inputs are random tensors of the right shapes; a training step is loss + backward +
-gradient clipping + AdamW step, as in ``sril_trl.train``.
+each preset: ``sril``, ``act``, and the Diffusion Policy baseline sampled with DDIM (10 steps) and
+DDPM (100 steps) -- one training measurement serves both samplers (the loss does not sample). Inputs
+are random tensors of the right shapes; a training step is loss + backward + gradient clipping +
+AdamW step, as in ``sril_trl.train``.
 
 Usage::
 
-    .venv/bin/python benchmarks/policy_latency.py [--presets sril act] [--configs state cpu-pixels paper]
+    .venv/bin/python benchmarks/policy_latency.py [--presets sril act diffusion-ddim10 diffusion-ddpm100]
+        [--configs state cpu-pixels paper]
         [--batch-size 8] [--threads 2] [--device cpu] [--json out.json]
 """
 from __future__ import annotations
@@ -32,6 +35,14 @@ CONFIGS = {
 }
 #: (warmup, measured) iterations for inference and training, per config
 ITERS = {"state": ((3, 20), (2, 10)), "cpu-pixels": ((2, 10), (1, 4)), "paper": ((1, 4), (1, 2))}
+#: table row -> (make_policy preset, kwargs overriding the config's; the denoiser has 4 decoder
+#: layers in every config, where PAPER_CONFIG's 1 is ACT's)
+PRESETS = {
+    "sril": ("sril", {}),
+    "act": ("act", {}),
+    "diffusion-ddim10": ("diffusion", dict(sampler="ddim", inference_steps=10, dec_layers=4)),
+    "diffusion-ddpm100": ("diffusion", dict(sampler="ddpm", inference_steps=100, dec_layers=4)),
+}
 
 
 def batch(policy, n: int, image_size) -> TensorDict:
@@ -65,10 +76,11 @@ def timed(fn, warmup: int, iters: int, device) -> list[float]:
     return out
 
 
-def measure(name: str, preset: str, batch_size: int, device) -> dict:
+def measure(name: str, row: str, batch_size: int, device, train_cache: dict) -> dict:
     cfg = CONFIGS[name]
+    preset, extra = PRESETS[row]
     torch.manual_seed(0)
-    policy = make_policy(preset, **cfg).to(device)
+    policy = make_policy(preset, **{**cfg, **extra}).to(device)
     image_size = cfg.get("image_size", (120, 160))
     (iw, ii), (tw, ti) = ITERS[name]
 
@@ -77,6 +89,23 @@ def measure(name: str, preset: str, batch_size: int, device) -> dict:
     with torch.no_grad():
         infer = timed(lambda: policy(one.clone()), iw, ii, device)
 
+    if (name, preset) in train_cache:
+        train = train_cache[name, preset]
+    else:
+        train = train_cache[name, preset] = _train_times(policy, batch_size, image_size, tw, ti, device)
+    return {
+        "config": name, "preset": row, "obs": cfg["obs"],
+        "image": "x".join(map(str, image_size)) if cfg["obs"] == "pixels" else "-",
+        "backbone": cfg.get("backbone", "resnet18") if cfg["obs"] == "pixels" else "-",
+        "d_model": cfg["d_model"], "K": cfg["chunk_size"],
+        "params_M": sum(p.numel() for p in policy.parameters()) / 1e6,
+        "infer_ms": 1e3 * statistics.median(infer),
+        "train_samples_per_s": batch_size / statistics.median(train),
+        "iters": f"{ii}/{ti}",
+    }
+
+
+def _train_times(policy, batch_size: int, image_size, tw: int, ti: int, device) -> list[float]:
     policy.train()
     loss_module = make_loss(policy)
     optim = torch.optim.AdamW(policy.parameters(), lr=1e-4)
@@ -89,17 +118,7 @@ def measure(name: str, preset: str, batch_size: int, device) -> dict:
         torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
         optim.step()
 
-    train = timed(step, tw, ti, device)
-    return {
-        "config": name, "preset": preset, "obs": cfg["obs"],
-        "image": "x".join(map(str, image_size)) if cfg["obs"] == "pixels" else "-",
-        "backbone": cfg.get("backbone", "resnet18") if cfg["obs"] == "pixels" else "-",
-        "d_model": cfg["d_model"], "K": cfg["chunk_size"],
-        "params_M": sum(p.numel() for p in policy.parameters()) / 1e6,
-        "infer_ms": 1e3 * statistics.median(infer),
-        "train_samples_per_s": batch_size / statistics.median(train),
-        "iters": f"{ii}/{ti}",
-    }
+    return timed(step, tw, ti, device)
 
 
 def machine(device) -> str:
@@ -119,7 +138,7 @@ def machine(device) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", nargs="+", default=["sril", "act"], choices=["sril", "act"])
+    parser.add_argument("--presets", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
     parser.add_argument("--batch-size", type=int, default=8, help="training batch size")
     parser.add_argument("--threads", type=int, default=2)
@@ -129,7 +148,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
 
-    rows = [measure(name, preset, args.batch_size, device) for name in args.configs for preset in args.presets]
+    train_cache: dict = {}
+    rows = [measure(name, row, args.batch_size, device, train_cache) for name in args.configs for row in args.presets]
     print(f"Machine: {machine(device)}\n")
     print(f"| config | preset | image | backbone | d_model | K | params (M) | inference ms (batch 1) "
           f"| training samples/s (batch {args.batch_size}) | iters (inf/train) |")

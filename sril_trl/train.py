@@ -46,6 +46,8 @@ from sril_trl import keys
 from sril_trl.modules import (
     CHECKPOINT_NAME,
     PAPER_CONFIG,
+    PRESETS,
+    TOTAL_LOSS_KEYS,
     ChunkPolicy,
     compute_stats,
     load_checkpoint,
@@ -67,7 +69,8 @@ class TrainConfig:
 
     Args:
         data: dataset directory (``sril_trl.data.load_demos``) or an in-memory flat TED tensordict.
-        preset, obs: policy preset (``"sril"``/``"act"``) and observation mode (``"state"``/``"pixels"``).
+        preset, obs: policy preset (``"sril"``/``"act"``/``"diffusion"``) and observation mode
+            (``"state"``/``"pixels"``).
         out: run directory (checkpoints, ``log.json``, ``config.json``).
         steps: total optimizer steps (a resumed run continues up to it).
         chunk_size, d_model: K and the transformer width (default 100 and 256, or the paper's with ``paper``).
@@ -295,7 +298,7 @@ def _validate(loss_module, dataset: ChunkDataset, index: torch.Tensor, batch_siz
             sums[k] = sums.get(k, 0.0) + float(v) * idx.numel()
         count += idx.numel()
     policy.train(was_training)
-    return {("loss" if k in ("loss_bc", "loss_act") else k): v / count for k, v in sums.items()}
+    return {("loss" if k in TOTAL_LOSS_KEYS else k): v / count for k, v in sums.items()}
 
 
 def _check_resume(cfg: TrainConfig, policy_kwargs: dict, saved_config: dict) -> None:
@@ -322,8 +325,8 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     cfg = TrainConfig(**config) if isinstance(config, dict) else dataclasses.replace(config)
     if data is not None:
         cfg.data = data
-    if cfg.preset not in ("sril", "act"):
-        raise ValueError(f"preset must be 'sril' or 'act', got {cfg.preset!r}")
+    if cfg.preset not in PRESETS:
+        raise ValueError(f"preset must be one of {PRESETS}, got {cfg.preset!r}")
     for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "val_samples"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")

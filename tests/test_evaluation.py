@@ -9,7 +9,7 @@ import torch
 
 from sril_trl.envs import TASKS
 from sril_trl.evaluation import EpisodeResult, aggregate, evaluate, loop_time, wilson_interval
-from sril_trl.evaluation.bench import ROWS, BenchConfig, markdown_table, run_bench
+from sril_trl.evaluation.bench import BenchConfig, markdown_table, run_bench
 from sril_trl.modules import make_policy
 
 
@@ -103,7 +103,7 @@ def test_tiny_bench_writes_the_schema(tmp_path):
     out = tmp_path / "results" / "tiny"
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["command"] == "sril bench --name tiny" and on_disk["rows"] == json.loads(json.dumps(summary["rows"]))
-    assert [r["variant"] for r in on_disk["rows"]] == list(ROWS)
+    assert [r["variant"] for r in on_disk["rows"]] == ["act_chunk", "act_te", "sril_no_sil", "sril"]
     for row in on_disk["rows"]:
         for key in ("task", "variant", "train_seed", "episodes", "success_rate", "stage_rates", "steps_mean",
                     "robot_time_s", "loop_time_s", "wall_s", "policy_calls_mean"):

@@ -162,7 +162,7 @@ def test_missing_observation_key_errors(data, stats):
     with pytest.raises(ValueError, match=r"qpos.*14"):
         policy(data[:2].set(keys.QPOS, torch.zeros(2, 13)))
     with pytest.raises(ValueError, match="preset"):
-        make_policy("diffusion")
+        make_policy("nope")
     with pytest.raises(ValueError, match="nheads"):
         make_policy("sril", d_model=30, nheads=4)
 

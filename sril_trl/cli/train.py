@@ -36,7 +36,7 @@ def register(subparsers) -> None:
                     "RUN/best.pt and RUN/log.json.",
     )
     p.add_argument("--data", help="dataset directory (sril record); with --resume default: the run's")
-    p.add_argument("--preset", choices=("sril", "act"), help="policy preset (default sril)")
+    p.add_argument("--preset", choices=("sril", "act", "diffusion"), help="policy preset (default sril)")
     p.add_argument("--obs", choices=("state", "pixels"), help="observation mode (default state)")
     p.add_argument("--out", default="runs/train", help="run directory (default runs/train)")
     p.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT_NAME}")

@@ -2,7 +2,8 @@
 
 Rows (paper Table I): ``act_chunk`` ACT (no integration: open-loop chunks), ``act_te`` ACT (temporal
 ensemble every step), ``sril_no_sil`` SRIL (w/o SIL: the SRIL checkpoint executed like ``act_te``),
-``sril`` SRIL (ensemble + cognitive offloading). Every stage of the pipeline is cached under the
+``sril`` SRIL (ensemble + cognitive offloading); optional ``diffusion`` (Diffusion Policy, open-loop chunks as in
+the paper) and ``diffusion_sril`` (the same checkpoint with offloading). Every stage of the pipeline is cached under the
 output folder (datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes.
 
 Examples:
@@ -35,12 +36,16 @@ ROWS = {
     "act_te": ("act", "act_te"),
     "sril_no_sil": ("sril", "act_te"),
     "sril": ("sril", "sril"),
+    "diffusion": ("diffusion", "act_chunk"),
+    "diffusion_sril": ("diffusion", "sril"),
 }
 ROW_NAMES = {
     "act_chunk": "ACT (No Integration)",
     "act_te": "ACT",
     "sril_no_sil": "SRIL (W/O SIL)",
     "sril": "SRIL",
+    "diffusion": "Diffusion Policy",
+    "diffusion_sril": "Diffusion Policy + offloading",
 }
 
 
@@ -50,7 +55,7 @@ class BenchConfig:
 
     name: str = "bench"
     tasks: Sequence[str] = ("transfer_cube",)
-    variants: Sequence[str] = tuple(ROWS)
+    variants: Sequence[str] = ("act_chunk", "act_te", "sril_no_sil", "sril")
     obs: str = "state"
     train_seeds: Sequence[int] = (0,)
     demos: int = 50
@@ -138,6 +143,7 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
             for variant in cfg.variants:
                 preset, mode = ROWS[variant]
                 if preset not in runs:
+                    # SRIL learns from the SPAM demos, the baselines from the raw ones
                     runs[preset] = _checkpoint(cfg, task, preset, seed, spam if preset == "sril" else raw)
                 result_file = cfg.out / "evals" / task / f"{variant}_s{seed}.json"
                 if result_file.exists():

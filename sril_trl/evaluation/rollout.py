@@ -69,6 +69,9 @@ def make_eval_env(policy, task: str, variant: str, *, max_steps: int | None = No
 def run_episode(env: TransformedEnv, policy: TimedPolicy, seed: int) -> tuple[EpisodeResult, TensorDictBase | None]:
     """One seeded episode; a simulator or policy fault fails this episode only."""
     env.set_seed(seed)
+    seed_policy = getattr(policy.policy, "set_seed", None)
+    if seed_policy is not None:  # stochastic policies (diffusion) sample reproducibly per episode
+        seed_policy(seed)
     start = time.perf_counter()
     try:
         rollout = env.rollout(env.base_env.max_steps, policy=policy, break_when_any_done=True)

@@ -1,4 +1,4 @@
-"""Chunking transformer policies (``sril`` and ``act`` presets), their backbone, stats and losses.
+"""Chunk policies (``sril``, ``act`` and ``diffusion`` presets), their backbone, stats and losses.
 
 Examples:
     >>> from sril_trl.modules import make_policy
@@ -14,7 +14,8 @@ from sril_trl.modules.checkpoint import (
     policy_checkpoint,
     save_checkpoint,
 )
-from sril_trl.modules.loss import MaskedACTLoss, make_loss, total_loss
+from sril_trl.modules.diffusion import DiffusionPolicy, MaskedDiffusionLoss, NoiseScheduler
+from sril_trl.modules.loss import TOTAL_LOSS_KEYS, MaskedACTLoss, make_loss, total_loss
 from sril_trl.modules.normalization import STD_FLOOR, compute_stats, identity_stats
 from sril_trl.modules.policy import (
     OBS_MODES,
@@ -31,6 +32,10 @@ __all__ = [
     "FrozenBatchNorm2d",
     "ResNetBackbone",
     "MaskedACTLoss",
+    "DiffusionPolicy",
+    "MaskedDiffusionLoss",
+    "NoiseScheduler",
+    "TOTAL_LOSS_KEYS",
     "make_policy",
     "load_policy",
     "make_loss",

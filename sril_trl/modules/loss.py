@@ -6,6 +6,8 @@
 * ``act``: :class:`MaskedACTLoss`, ACT's L1 (std-scaled, masked the same way) + kl_weight * KL,
   outputs ``"loss_act"`` (total), ``"loss_reconstruction"``, ``"loss_kl"``. In eval mode the
   policy uses z = 0, so the reconstruction term is then the inference-time error and KL = 0.
+* ``diffusion``: :class:`~sril_trl.modules.diffusion.MaskedDiffusionLoss`, the epsilon-prediction
+  DDPM loss masked the same way, output ``"loss_diffusion_bc"``.
 
 The masked mean divides by the number of valid elements (BCLoss's reduction), where ACT's code
 divided the masked sum by all elements, padded ones included.
@@ -33,7 +35,10 @@ from torchrl.objectives import ACTLoss, BCLoss, LossModule
 
 from sril_trl import keys
 
-__all__ = ["MaskedACTLoss", "make_loss", "total_loss"]
+__all__ = ["MaskedACTLoss", "make_loss", "total_loss", "TOTAL_LOSS_KEYS"]
+
+#: the differentiable total of each preset's loss output (the first one present is the total)
+TOTAL_LOSS_KEYS = ("loss_act", "loss_bc", "loss_diffusion_bc")
 
 
 class _ScaledError:
@@ -94,6 +99,10 @@ class MaskedACTLoss(ACTLoss):
 
 def make_loss(policy) -> LossModule:
     """The training loss of a :class:`~sril_trl.modules.ChunkPolicy` (per its preset)."""
+    if policy.preset == "diffusion":
+        from sril_trl.modules.diffusion import MaskedDiffusionLoss
+
+        return MaskedDiffusionLoss(policy)
     if policy.preset == "sril":
         with warnings.catch_warnings():
             # BCLoss lacks the target_actor_network_params annotation torchrl's LossModule checks for
@@ -105,5 +114,9 @@ def make_loss(policy) -> LossModule:
 
 
 def total_loss(loss_td: TensorDictBase) -> torch.Tensor:
-    """The differentiable total of a :func:`make_loss` output (``loss_act`` or ``loss_bc``)."""
-    return loss_td["loss_act"] if "loss_act" in loss_td.keys() else loss_td["loss_bc"]
+    """The differentiable total of a :func:`make_loss` output (the first of :data:`TOTAL_LOSS_KEYS`)."""
+    present = loss_td.keys()
+    for key in TOTAL_LOSS_KEYS:
+        if key in present:
+            return loss_td[key]
+    raise KeyError(f"the loss output has none of {TOTAL_LOSS_KEYS}; its keys are {sorted(present)}")

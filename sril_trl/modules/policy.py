@@ -1,5 +1,8 @@
 """Chunking transformer policies (paper eq. 9-12): the ``sril`` and ``act`` presets.
 
+(The ``diffusion`` preset, a Diffusion Policy baseline, reuses the ``sril`` observation encoder; its
+denoiser is this decoder with pre-norm GELU layers over the noisy actions: :mod:`sril_trl.modules.diffusion`.)
+
 A :class:`ChunkPolicy` is a TensorDictModule reading observation keys and writing the action chunk
 ``("vla_action", "chunk")`` ``[*B, K, C]`` in physical units (normalization is inside the module).
 
@@ -55,7 +58,7 @@ __all__ = ["ChunkTransformer", "ChunkPolicy", "MissingKeyError", "make_policy", 
 
 logger = logging.getLogger(__name__)
 
-PRESETS = ("sril", "act")
+PRESETS = ("sril", "act", "diffusion")
 OBS_MODES = ("state", "pixels")
 
 #: the paper's sizes (ResNet34, d_model 512, 480x640 images, K = 100; ACT's feed-forward 3200).
@@ -79,7 +82,8 @@ _KEY_OF = {"qpos": keys.QPOS, "qvel": keys.QVEL, "eeft": keys.EEFT, "env_state":
 
 
 def _input_names(preset: str, obs: str) -> list[str]:
-    names = ["qpos", "qvel", "eeft", "last_action"] if preset == "sril" else ["qpos"]
+    # sril and diffusion read the full state; ACT reads qpos only
+    names = ["qpos"] if preset == "act" else ["qpos", "qvel", "eeft", "last_action"]
     return names + (["env_state"] if obs == "state" else [])
 
 
@@ -121,6 +125,9 @@ class ChunkTransformer(nn.Module):
     is in training mode with a ``target`` chunk (physical units, for its CVAE encoder).
     """
 
+    #: extra ``nn.TransformerDecoderLayer`` arguments (ACT's post-norm ReLU layer here; subclasses may differ)
+    decoder_layer_kwargs: dict = {}
+
     def __init__(
         self,
         preset: str,
@@ -159,7 +166,7 @@ class ChunkTransformer(nn.Module):
         )
 
         # one-token projections; their order is the token order
-        if preset == "sril":
+        if preset != "act":
             self.state_proj = nn.Sequential(nn.Linear(30, d_model), nn.ReLU(), nn.Linear(d_model, d_model))
             self.last_action_proj = nn.Linear(keys.ACTION_DIM, d_model)
             n_tokens = 2
@@ -185,7 +192,8 @@ class ChunkTransformer(nn.Module):
         self.token_pos = nn.Embedding(n_tokens, d_model)
         self.encoder = _encoder(d_model, nheads, ff_dim, dropout, enc_layers)
         self.queries = nn.Embedding(chunk_size, d_model)
-        dec_layer = nn.TransformerDecoderLayer(d_model, nheads, ff_dim, dropout, batch_first=True)
+        dec_layer = nn.TransformerDecoderLayer(d_model, nheads, ff_dim, dropout, batch_first=True,
+                                               **self.decoder_layer_kwargs)
         self.decoder = nn.TransformerDecoder(dec_layer, dec_layers, norm=nn.LayerNorm(d_model))
         self.head = nn.Linear(d_model, self.chunk_dim)
 
@@ -232,8 +240,10 @@ class ChunkTransformer(nn.Module):
         z = mu + (0.5 * log_var).exp() * torch.randn_like(mu)
         return z, mu, log_var
 
-    def forward(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None):
+    def encode(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
+               is_pad: torch.Tensor | None = None):
+        """The encoder memory ``[N, S, d_model]`` of the inputs (N = the product of the batch dims) and
+        ACT's ``(mu, log_var)`` ``[N, latent_dim]`` (``None`` unless as described in :meth:`forward`)."""
         n_state = len(self.input_names)
         batch = inputs[0].shape[:-1]
         n = math.prod(batch)
@@ -242,7 +252,7 @@ class ChunkTransformer(nn.Module):
             self._check(name, value, batch)
             x[name] = self.norm[name](value.reshape(n, -1).float())
         mu = log_var = None
-        if self.preset == "sril":
+        if self.preset != "act":
             tokens = [self.state_proj(torch.cat([x["qpos"], x["qvel"], x["eeft"]], -1)),
                       self.last_action_proj(x["last_action"])]
         else:
@@ -257,7 +267,13 @@ class ChunkTransformer(nn.Module):
         if self.obs == "pixels":
             img_tokens, img_pos = self._image_tokens(inputs[n_state:], n)
             src = torch.cat([src, img_tokens + img_pos], 1)
-        memory = self.encoder(src)
+        return self.encoder(src), mu, log_var
+
+    def forward(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
+                is_pad: torch.Tensor | None = None):
+        batch = inputs[0].shape[:-1]
+        memory, mu, log_var = self.encode(*inputs, target=target, is_pad=is_pad)
+        n = memory.shape[0]
         out = self.decoder(self.queries.weight.expand(n, -1, -1), memory)
         chunk = self.norm["chunk"].inverse(self.head(out)).reshape(*batch, self.chunk_size, self.chunk_dim)
         if mu is not None:
@@ -314,13 +330,18 @@ class ChunkPolicy(TensorDictModule):
             f"tensordict has no such entry; its observations are {present}"
         )
 
-    def forward(self, tensordict: TensorDictBase, *args, tensordict_out=None, **kwargs) -> TensorDictBase:
+    def inputs(self, tensordict: TensorDictBase) -> list[torch.Tensor]:
+        """The :attr:`in_keys` entries of ``tensordict`` in order (a clear error names a missing one)."""
         inputs = []
         for key in self.in_keys:
             value = tensordict.get(key, None)
             if value is None:
                 raise self._missing(key, tensordict)
             inputs.append(value)
+        return inputs
+
+    def forward(self, tensordict: TensorDictBase, *args, tensordict_out=None, **kwargs) -> TensorDictBase:
+        inputs = self.inputs(tensordict)
         target = is_pad = None
         if self.preset == "act" and self.training:
             target = tensordict.get(keys.ACTION_CHUNK_KEY, None)
@@ -347,7 +368,7 @@ def make_policy(
     d_model: int = 256,
     nheads: int = 8,
     enc_layers: int = 4,
-    dec_layers: int = 1,
+    dec_layers: int | None = None,
     ff_dim: int | None = None,
     dropout: float = 0.1,
     backbone: str = "resnet18",
@@ -360,14 +381,21 @@ def make_policy(
     env_state_dim: int | None = None,
     pretrained_backbone: str | Path | None = None,
     task: str | None = None,
+    diffusion_steps: int = 100,
+    inference_steps: int | None = None,
+    sampler: str = "ddim",
+    beta_schedule: str = "squaredcos_cap_v2",
+    clip_sample: float | None = 6.0,
 ) -> ChunkPolicy:
     """Build a :class:`ChunkPolicy` (``make_policy(preset, **PAPER_CONFIG)`` gives the paper's sizes).
 
     Args:
-        preset: ``"sril"`` (28-dim chunks: positions + velocities, MSE) or ``"act"`` (14-dim, CVAE).
+        preset: ``"sril"`` (28-dim chunks: positions + velocities, MSE), ``"act"`` (14-dim, CVAE) or
+            ``"diffusion"`` (14-dim, Diffusion Policy: :class:`~sril_trl.modules.diffusion.DiffusionPolicy`).
         obs: ``"state"`` (qpos/qvel/eeft/env_state, no images) or ``"pixels"`` (images from ``cameras``).
         chunk_size: K, actions per chunk.
-        d_model, nheads, enc_layers, dec_layers, ff_dim (default 4 * d_model), dropout: transformer sizes.
+        d_model, nheads, enc_layers, dec_layers, ff_dim (default 4 * d_model), dropout: transformer sizes
+            (``dec_layers`` default: 1, or 4 denoiser layers for ``diffusion``).
         backbone: ``"resnet18"`` or ``"resnet34"`` (pixel mode).
         backbone_norm: ``"frozen"`` (FrozenBatchNorm), ``"batch"`` (BatchNorm2d), or ``"auto"``:
             frozen when ``pretrained_backbone`` is given, batch otherwise (training from scratch).
@@ -379,11 +407,15 @@ def make_policy(
             else 7 (one free-joint object).
         pretrained_backbone: path of a local torchvision ResNet state dict (never downloaded).
         task: the task the policy is trained for (checked by ``load_policy(..., task=...)``).
+        diffusion_steps, inference_steps, sampler, beta_schedule, clip_sample: the ``diffusion``
+            preset's noise schedule and sampler, see :func:`~sril_trl.modules.diffusion.diffusion_config`.
     """
     _check_choice("preset", preset, PRESETS)
     _check_choice("obs", obs, OBS_MODES)
     _check_choice("backbone", backbone, tuple(RESNET_LAYERS))
     _check_choice("backbone_norm", backbone_norm, ("auto", "frozen", "batch"))
+    if dec_layers is None:
+        dec_layers = 4 if preset == "diffusion" else 1
     for name, value in dict(chunk_size=chunk_size, d_model=d_model, nheads=nheads, enc_layers=enc_layers,
                             dec_layers=dec_layers, latent_dim=latent_dim).items():
         if not isinstance(value, int) or value < 1:
@@ -431,10 +463,19 @@ def make_policy(
                   dropout=dropout, backbone=backbone, backbone_norm=backbone_norm, cameras=list(cameras),
                   image_size=list(image_size), latent_dim=latent_dim, kl_weight=kl_weight,
                   env_state_dim=env_state_dim, task=task)
-    net = ChunkTransformer(
+    net_cls, policy_cls, extra = ChunkTransformer, ChunkPolicy, {}
+    if preset == "diffusion":
+        from sril_trl.modules import diffusion  # imports this module
+
+        extra = diffusion.diffusion_config(
+            d_model=d_model, diffusion_steps=diffusion_steps, inference_steps=inference_steps,
+            sampler=sampler, beta_schedule=beta_schedule, clip_sample=clip_sample)
+        config.update(extra)
+        net_cls, policy_cls = diffusion.DiffusionChunkNet, diffusion.DiffusionPolicy
+    net = net_cls(
         preset, obs, chunk_size=chunk_size, d_model=d_model, nheads=nheads, enc_layers=enc_layers,
         dec_layers=dec_layers, ff_dim=config["ff_dim"], dropout=dropout, backbone=backbone,
         backbone_norm=backbone_norm, cameras=cameras, image_size=image_size, latent_dim=latent_dim,
-        env_state_dim=env_state_dim, stats=stats, pretrained_backbone=pretrained_backbone,
+        env_state_dim=env_state_dim, stats=stats, pretrained_backbone=pretrained_backbone, **extra,
     )
-    return ChunkPolicy(net, config=config, stats=stats, task=task)
+    return policy_cls(net, config=config, stats=stats, task=task)
