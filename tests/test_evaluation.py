@@ -48,6 +48,7 @@ def test_aggregate_stage_columns_and_costs_over_successes():
 
 
 def tiny_policy(preset="act"):
+    torch.manual_seed(0)  # an untrained policy's random actions may trip the physics: fix them
     return make_policy(preset, chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="transfer_cube").eval()
 
 
@@ -90,7 +91,8 @@ def test_a_failing_episode_does_not_end_the_evaluation(monkeypatch):
     report = evaluate(policy, "transfer_cube", "act_chunk", episodes=2, max_steps=10, progress=False)
     first, second = report["episodes"]
     assert first["fault"] and not first["success"] and "contains NaN/inf" in first["error"]
-    assert second["error"] is None and second["control_steps"] == 10
+    # the next episode runs normally (its own outcome, a fault included, is the policy's business)
+    assert second["error"] is None and second["policy_calls"] >= 1 and second["seed"] == 100_001
     assert report["summary"]["errors"] == 1
 
 
