@@ -19,26 +19,28 @@ def register(sub) -> None:
 
 
 def plot_sweep(points: list[dict], path: Path, title: str) -> Path:
+    """Success rate, and policy calls and time to success, against COT (paper Fig. 5)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cots = [p["cot"] for p in points]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(cots, [p["success_rate"] for p in points], "o-", color="tab:green", label="success rate")
-    ax.set_xlabel("COT")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.05)
-    ax2 = ax.twinx()
-    def times(key):
+    def series(key):
         return [float("nan") if p[key] is None else p[key] for p in points]
 
-    ax2.plot(cots, times("loop_time_s"), "s--", color="tab:blue", label="loop time (s)")
-    ax2.plot(cots, times("robot_time_s"), "^:", color="tab:orange", label="robot time (s)")
-    ax2.set_ylabel("time to success (s)")
+    cots = [p["cot"] for p in points]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax1.plot(cots, series("success_rate"), "o-", color="tab:green")
+    ax1.set(xlabel="COT", ylabel="success rate", ylim=(0, 1.05), title="success")
+    ax2.plot(cots, series("policy_calls_mean"), "o-", color="tab:red", label="policy calls")
+    ax2.set(xlabel="COT", ylabel="policy calls per successful episode", title="inference vs time")
+    ax3 = ax2.twinx()
+    ax3.plot(cots, series("loop_time_s"), "s--", color="tab:blue", label="loop time (s)")
+    ax3.plot(cots, series("robot_time_s"), "^:", color="tab:orange", label="robot time (s)")
+    ax3.set_ylabel("time to success (s)")
+    ax3.set_ylim(bottom=0)
     fig.legend(loc="lower right", fontsize=8)
-    ax.set_title(title)
+    fig.suptitle(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
