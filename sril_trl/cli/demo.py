@@ -1,8 +1,10 @@
 """``sril demo``: the README's main command, a small Table I on transfer cube in minutes on a CPU.
 
 Records a few scripted transfer-cube demos, trains small state-obs ACT (raw demos) and SRIL (SPAM
-demos) policies, evaluates the four rows and prints the side-by-side table. It is ``sril bench`` with
-small settings; everything is cached under ``--out``, so a second run only prints.
+demos, re-simulated: ``sril downsample --resimulate``; ``--paper-spam`` trains on the SPAM-downsampled
+recordings as the paper does) policies, evaluates the four rows and prints the side-by-side table. It
+is ``sril bench`` with small settings; everything is cached under ``--out``, so a second run only
+prints.
 """
 from __future__ import annotations
 
@@ -17,8 +19,10 @@ def register(sub) -> None:
     p = sub.add_parser("demo", help="record, train small ACT and SRIL policies, print the Table I rows")
     p.add_argument("--out", default="runs/demo")
     p.add_argument("--task", default="transfer_cube")
-    p.add_argument("--demos", type=int, default=20)
-    p.add_argument("--steps", type=int, default=2000, help="training steps per policy")
+    p.add_argument("--demos", type=int, default=30)
+    p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
+    p.add_argument("--paper-spam", action="store_true",
+                   help="train SRIL on the SPAM-downsampled recordings (no re-simulation)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per row")
     p.set_defaults(func=run)
 
@@ -28,6 +32,7 @@ def run(args) -> int:
 
     cfg = BenchConfig(
         name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps,
+        resimulate=not args.paper_spam,
         batch_size=16, lr=3e-4, chunk_size=50, d_model=128, policy=dict(DEMO_POLICY),
         root=args.out, cache=args.out,
     )
