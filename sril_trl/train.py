@@ -43,6 +43,7 @@ from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
 from sril_trl import keys
+from sril_trl.data.demos import atomic_write_json
 from sril_trl.modules import (
     CHECKPOINT_NAME,
     PAPER_CONFIG,
@@ -268,12 +269,6 @@ def _split_episodes(data: TensorDictBase, val_episodes: int, seed: int) -> tuple
 # -- training -----------------------------------------------------------------------------------------
 
 
-def _atomic_json(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
 def _optimizer(policy: ChunkPolicy, cfg: TrainConfig) -> torch.optim.Optimizer:
     backbone, rest = [], []
     for name, p in policy.named_parameters():
@@ -391,7 +386,7 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     if val_idx.numel() > cfg.val_samples:
         val_idx = val_idx[torch.linspace(0, val_idx.numel() - 1, cfg.val_samples).round().long()]
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_json(cfg.to_json(), out / "config.json")
+    atomic_write_json(cfg.to_json(), out / "config.json")
 
     def checkpoint(path: Path, resumable: bool = True) -> None:
         extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir)
@@ -409,7 +404,7 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
         if val["loss"] < best:
             best = val["loss"]
             checkpoint(out / "best.pt", resumable=False)
-        _atomic_json(log, out / "log.json")
+        atomic_write_json(log, out / "log.json")
 
     if resumed is None:
         evaluate()
@@ -443,13 +438,13 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
                             val=f"{best:.4f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             checkpoint(ckpt_path)
-            _atomic_json(log, out / "log.json")
+            atomic_write_json(log, out / "log.json")
     bar.close()
     if resumed is not None and int(resumed["step"]) >= cfg.steps:
         logger.info("checkpoint already at step %d >= steps=%d, nothing to do", step, cfg.steps)
     if not ckpt_path.exists():
         checkpoint(ckpt_path)
-    _atomic_json(log, out / "log.json")
+    atomic_write_json(log, out / "log.json")
     return ckpt_path
 
 
