@@ -72,4 +72,4 @@ DT = 0.02
 
 def image_key(camera: str) -> tuple[str, str, str]:
     """The observation key of a camera's uint8 [3, H, W] image."""
-    return (*IMAGE_KEY, camera) if isinstance(IMAGE_KEY, tuple) else (IMAGE_KEY, camera)
+    return (*IMAGE_KEY, camera)
