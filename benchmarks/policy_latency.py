@@ -2,14 +2,14 @@
 
 Three configurations: ``state`` (no images, d_model 256, K 100), ``cpu-pixels`` (one 120x160 camera,
 ResNet18, d_model 256, K 100) and ``paper`` (one 480x640 camera, ResNet34, d_model 512, K 100), for
-each preset: ``sril``, ``act``, and the Diffusion Policy baseline sampled with DDIM (10 steps) and
-DDPM (100 steps) -- one training measurement serves both samplers (the loss does not sample). Inputs
+each preset: ``sril``, ``act``, and the Diffusion Policy baseline sampled with DDPM (10 strided steps,
+the preset's default), DDIM (10 steps) and DDPM (100 steps) -- one training measurement serves every sampler (the loss does not sample). Inputs
 are random tensors of the right shapes; a training step is loss + backward + gradient clipping +
 AdamW step, as in ``sril_trl.train``.
 
 Usage::
 
-    .venv/bin/python benchmarks/policy_latency.py [--presets sril act diffusion-ddim10 diffusion-ddpm100]
+    .venv/bin/python benchmarks/policy_latency.py [--presets sril act diffusion-ddpm10 diffusion-ddim10 diffusion-ddpm100]
         [--configs state cpu-pixels paper]
         [--batch-size 8] [--threads 2] [--device cpu] [--json out.json]
 """
@@ -40,6 +40,7 @@ ITERS = {"state": ((3, 20), (2, 10)), "cpu-pixels": ((2, 10), (1, 4)), "paper": 
 PRESETS = {
     "sril": ("sril", {}),
     "act": ("act", {}),
+    "diffusion-ddpm10": ("diffusion", dict(sampler="ddpm", inference_steps=10, dec_layers=4)),
     "diffusion-ddim10": ("diffusion", dict(sampler="ddim", inference_steps=10, dec_layers=4)),
     "diffusion-ddpm100": ("diffusion", dict(sampler="ddpm", inference_steps=100, dec_layers=4)),
 }

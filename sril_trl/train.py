@@ -296,12 +296,17 @@ def _validate(loss_module, dataset: ChunkDataset, index: torch.Tensor, batch_siz
     return {("loss" if k in TOTAL_LOSS_KEYS else k): v / count for k, v in sums.items()}
 
 
+#: policy kwargs that only change how a trained policy samples: a resumed run may change them
+INFERENCE_ONLY_KWARGS = ("sampler", "inference_steps")
+
+
 def _check_resume(cfg: TrainConfig, policy_kwargs: dict, saved_config: dict) -> None:
     """The policy the config asks for must be the checkpoint's (loop settings such as steps may change)."""
     asked = {"preset": cfg.preset, **policy_kwargs}
     for name, value in asked.items():
         value = list(value) if isinstance(value, tuple) else value
-        if name not in saved_config or value is None or (name == "backbone_norm" and value == "auto"):
+        if (name not in saved_config or value is None or (name == "backbone_norm" and value == "auto")
+                or name in INFERENCE_ONLY_KWARGS):
             continue
         if value != saved_config[name]:
             raise ValueError(
@@ -357,7 +362,8 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     if resumed is not None:
-        policy = make_policy(**resumed["config"], stats=TensorDict(resumed["stats"]))
+        sampling = {k: policy_kwargs[k] for k in INFERENCE_ONLY_KWARGS if policy_kwargs.get(k) is not None}
+        policy = make_policy(**{**resumed["config"], **sampling}, stats=TensorDict(resumed["stats"]))
         policy.load_state_dict(resumed["state_dict"])
     else:
         stat_keys = [k for k in (*TARGET_KEYS, *STATE_KEYS) if flat.get(k, None) is not None]

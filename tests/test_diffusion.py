@@ -86,6 +86,25 @@ def test_reverse_chain_with_the_true_noise_recovers_x0(sampler, steps):
     torch.testing.assert_close(x, x0, rtol=1e-6, atol=1e-6)  # (the oracle uses the float32 abar)
 
 
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_reverse_chain_with_the_exact_gaussian_denoiser_samples_the_data_distribution(sampler):
+    """Data x0 ~ N(mu, s^2): E[eps | x_t] = sqrt(1-a) (x_t - sqrt(a) mu) / (a s^2 + 1 - a) in closed form.
+
+    Both full 100-step chains then draw from N(mu, s^2) (20k samples: the mean's standard error is
+    0.002, the std's 0.0015); the samplers differ only with an imperfect denoiser.
+    """
+    mu, s = 0.7, 0.3
+    sched = NoiseScheduler(T)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(20_000, 1, 1, generator=g, dtype=torch.float64)
+    for t, t_prev in sched.timesteps(T):
+        a = sched._alphas_cumprod[t]
+        eps = (1 - a) ** 0.5 * (x - a**0.5 * mu) / (a * s * s + 1 - a)
+        x = sched.step(eps, t, t_prev, x, sampler=sampler, clip_sample=6.0, generator=g)
+    assert x.mean().item() == pytest.approx(mu, abs=0.01)
+    assert x.std().item() == pytest.approx(s, abs=0.02)
+
+
 # ---------------------------------------------------------------------------------------------- policy
 @pytest.mark.parametrize("obs", ["state", "pixels"])
 def test_keys_shapes_and_attributes(obs, data, stats):
@@ -98,9 +117,9 @@ def test_keys_shapes_and_attributes(obs, data, stats):
     torch.testing.assert_close(policy.action_std, stats["action", "std"])
     cfg = policy.config
     assert (cfg["diffusion_steps"], cfg["inference_steps"], cfg["sampler"], cfg["beta_schedule"],
-            cfg["clip_sample"], cfg["dec_layers"]) == (100, 10, "ddim", "squaredcos_cap_v2", 6.0, 2)
+            cfg["clip_sample"], cfg["dec_layers"]) == (100, 10, "ddpm", "squaredcos_cap_v2", 6.0, 2)
     assert make_policy("diffusion", d_model=16, nheads=2).config["dec_layers"] == 4  # the preset's default
-    assert make_policy("diffusion", d_model=16, nheads=2, sampler="ddpm").inference_steps == 100
+    assert make_policy("diffusion", d_model=16, nheads=2, sampler="ddim").inference_steps == 10
     with torch.no_grad():
         for batch in [(3,), (), (2, 2)]:
             td = data[:4].reshape(2, 2) if batch == (2, 2) else (data[0] if batch == () else data[:3])
@@ -120,7 +139,7 @@ def test_denoiser_output_shapes_and_checks(data, stats):
 
 def test_sample_is_the_ddim_chain_in_physical_units(data, stats):
     """The policy output equals a hand-written DDIM chain (closed-form abar) from the seeded noise."""
-    policy = tiny("state", stats).eval()
+    policy = tiny("state", stats, sampler="ddim").eval()
     td = data[:2].clone()
     with torch.no_grad():
         chunk = policy.set_seed(7)(td.clone())[keys.ACTION_CHUNK_KEY]
@@ -133,6 +152,29 @@ def test_sample_is_the_ddim_chain_in_physical_units(data, stats):
             x0 = ((x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-6.0, 6.0)
             eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
             x = math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps
+    expected = x * stats["action", "std"] + stats["action", "mean"]
+    torch.testing.assert_close(chunk, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_default_sample_is_the_strided_ddpm_chain_in_physical_units(data, stats):
+    """Default sampler: DDPM posterior steps between timesteps 10 apart, noise drawn in chain order."""
+    policy = tiny("state", stats).eval()
+    assert (policy.sampler, policy.inference_steps) == ("ddpm", 10)
+    td = data[:2].clone()
+    with torch.no_grad():
+        chunk = policy.set_seed(7)(td.clone())[keys.ACTION_CHUNK_KEY]
+        net = policy.module
+        memory = net.encode(*policy.inputs(td))[0]
+        g = torch.Generator().manual_seed(7)
+        x = torch.randn(2, K, 14, generator=g)
+        for t in range(90, -1, -10):
+            ab, ab_prev = cosine_abar(t), (cosine_abar(t - 10) if t >= 10 else 1.0)
+            beta = 1 - ab / ab_prev
+            eps = net.denoise(x, torch.full((2,), t), memory)
+            x0 = ((x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)).clamp(-6.0, 6.0)
+            x = (math.sqrt(ab_prev) * beta * x0 + math.sqrt(1 - beta) * (1 - ab_prev) * x) / (1 - ab)
+            if t > 0:
+                x = x + math.sqrt(beta * (1 - ab_prev) / (1 - ab)) * torch.randn(2, K, 14, generator=g)
     expected = x * stats["action", "std"] + stats["action", "mean"]
     torch.testing.assert_close(chunk, expected, rtol=1e-4, atol=1e-5)
 
@@ -164,12 +206,12 @@ def test_sampling_is_deterministic_under_a_fixed_seed(sampler, data, stats):
 
 def test_set_sampler_changes_the_chain_and_the_config(stats):
     policy = tiny("state", stats)
-    assert policy.set_sampler("ddpm") is policy
+    assert policy.set_sampler("ddpm", 100) is policy
     assert (policy.sampler, policy.inference_steps, policy.config["inference_steps"]) == ("ddpm", 100, 100)
     policy.set_sampler(inference_steps=20)
     assert (policy.sampler, policy.inference_steps) == ("ddpm", 20)
-    policy.set_sampler("ddim")
-    assert (policy.sampler, policy.inference_steps) == ("ddim", 10)
+    policy.set_sampler("ddim")  # keeps the step count
+    assert (policy.sampler, policy.inference_steps, policy.config["sampler"]) == ("ddim", 20, "ddim")
     with pytest.raises(ValueError, match=r"inference_steps must be an int in \[1, diffusion_steps=100\]"):
         policy.set_sampler(inference_steps=101)
 
@@ -323,7 +365,22 @@ def test_cli_trains_the_preset_and_the_checkpoint_loads(tmp_path):
     assert main(argv) == 0
     policy = load_policy(run, task="transfer_cube")
     assert isinstance(policy, DiffusionPolicy) and policy.config["preset"] == "diffusion"
-    assert (policy.chunk_size, policy.sampler, policy.inference_steps) == (3, "ddim", 10)
+    assert (policy.chunk_size, policy.sampler, policy.inference_steps) == (3, "ddpm", 10)
+    # the sampler is an inference setting: a resumed run may change it, eval may override it
+    assert main(argv[:-1] + ["--steps", "3", "--resume", "--sampler", "ddim", "--inference-steps", "4",
+                             "--no-progress"]) == 0
+    assert (load_policy(run).sampler, load_policy(run).inference_steps) == ("ddim", 4)
+    report = tmp_path / "eval.json"
+    assert main(["eval", "--run", str(run), "--task", "transfer_cube", "--variant", "act_chunk", "--episodes", "1",
+                 "--max-steps", "4", "--sampler", "ddpm", "--inference-steps", "2", "--out", str(report)]) == 0
+    assert json.loads(report.read_text())["policy"] == {"preset": "diffusion", "obs": "state", "chunk_size": 3,
+                                                        "sampler": "ddpm", "inference_steps": 2}
+    act = tmp_path / "act"
+    assert main(["train", "--data", str(demos), "--preset", "act", "--steps", "1", "--batch-size", "2", "--chunk-size",
+                 "3", "--d-model", "16", "--nheads", "2", "--enc-layers", "1", "--out", str(act), "--no-progress"]) == 0
+    with pytest.raises(SystemExit, match="apply to diffusion policies"):
+        main(["eval", "--run", str(act), "--task", "transfer_cube", "--episodes", "1", "--max-steps", "2",
+              "--sampler", "ddim"])
 
 
 @pytest.mark.parametrize("obs", ["state", "pixels"])

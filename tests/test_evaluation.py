@@ -119,3 +119,25 @@ def test_tiny_bench_writes_the_schema(tmp_path):
     again = run_bench(cfg, command="sril bench --name tiny")
     assert json.loads(json.dumps(again["rows"])) == on_disk["rows"]
     assert "### transfer_cube" in markdown_table(again)
+
+
+def test_bench_trains_the_diffusion_rows_with_their_own_settings(tmp_path):
+    cfg = BenchConfig(name="dp", tasks=["transfer_cube"], train_seeds=[0], demos=2, episodes=1, steps=3,
+                      batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+                      variants=["diffusion", "diffusion_te", "diffusion_sril"],
+                      diffusion={"steps": 2, "batch_size": 2, "policy": {"dec_layers": 1, "inference_steps": 2}},
+                      root=str(tmp_path / "results"), cache=str(tmp_path / "cache"))
+    summary = run_bench(cfg)
+    assert [(r["variant"], r["offload"]["mode"]) for r in summary["rows"]] == [
+        ("diffusion", "act_chunk"), ("diffusion_te", "act_te"), ("diffusion_sril", "sril")]
+    ckpt = torch.load(tmp_path / "cache" / "dp" / "runs" / "transfer_cube" / "diffusion_s0" / "checkpoint.pt",
+                      weights_only=False)
+    assert ckpt["train_config"]["steps"] == 2 and ckpt["train_config"]["batch_size"] == 2
+    assert (ckpt["config"]["dec_layers"], ckpt["config"]["inference_steps"], ckpt["config"]["nheads"]) == (1, 2, 2)
+    report = json.loads((tmp_path / "results" / "dp" / "evals" / "transfer_cube" / "diffusion_sril_s0.json").read_text())
+    assert report["policy"]["sampler"] == "ddpm" and report["policy"]["inference_steps"] == 2
+    table = markdown_table(summary)
+    assert "| Diffusion Policy (TE) |" in table and "| Diffusion Policy + offloading |" in table
+    bad = BenchConfig(**{**cfg.__dict__, "name": "bad", "diffusion": {"stepz": 2}})
+    with pytest.raises(ValueError, match=r"BenchConfig.diffusion: unknown training settings \['stepz'\]"):
+        run_bench(bad)

@@ -30,6 +30,9 @@ def register(sub) -> None:
     p.add_argument("--chunk-size", type=int, default=100)
     p.add_argument("--d-model", type=int, default=256)
     p.add_argument("--policy", type=json.loads, default={}, help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\'')
+    p.add_argument("--diffusion", type=json.loads, default={},
+                   help='JSON training overrides for the diffusion rows, e.g. \'{"steps": 9000, "batch_size": 32, '
+                        '"policy": {"dec_layers": 4}}\'')
     p.add_argument("--spam", type=json.loads, default={}, help='JSON SPAMDownsample kwargs, e.g. \'{"fm": 5}\'')
     p.add_argument("--spam-resimulate", action="store_true",
                    help="train SRIL on the simulator's replays of the SPAM demos (see sril downsample --resimulate)")
@@ -48,7 +51,7 @@ def config_from_args(args):
         name=args.name, tasks=args.tasks, variants=args.variants, obs=args.obs, train_seeds=args.train_seeds,
         demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, chunk_size=args.chunk_size, d_model=args.d_model,
-        policy=args.policy, spam=args.spam, resimulate=args.spam_resimulate, offload=args.offload, task_offload=args.task_offload,
+        policy=args.policy, diffusion=args.diffusion, spam=args.spam, resimulate=args.spam_resimulate, offload=args.offload, task_offload=args.task_offload,
         root=args.root, cache=args.cache,
     )
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
+
 
 def add_offload_arguments(p) -> None:
     g = p.add_argument_group("SRILOffload (defaults: the mode's presets)")
@@ -28,6 +30,7 @@ def register(sub) -> None:
     p.add_argument("--video", default=None, help="save the first episode as .mp4 or .gif")
     p.add_argument("--out", default=None, help="JSON report path")
     add_offload_arguments(p)
+    add_sampler_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -47,7 +50,7 @@ def run(args) -> int:
     from sril_trl.evaluation import evaluate
     from sril_trl.modules import load_policy
 
-    policy = load_policy(args.run, task=args.task)
+    policy = apply_sampler_arguments(load_policy(args.run, task=args.task), args)
     report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
                       max_steps=args.max_steps, video=args.video, **offload_kwargs(args))
     report["checkpoint"] = str(args.run)

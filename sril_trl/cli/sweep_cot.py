@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from sril_trl.cli.eval import add_offload_arguments, offload_kwargs
+from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
 
 
 def register(sub) -> None:
@@ -15,6 +16,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=200_000, help="first episode seed (validation seeds)")
     p.add_argument("--out", default="runs/sweep_cot", help="folder for sweep.json and sweep.png")
     add_offload_arguments(p)
+    add_sampler_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -56,7 +58,7 @@ def run(args) -> int:
     cots = [float(c) for c in args.cots.split(",") if c]
     kwargs = offload_kwargs(args)
     kwargs.pop("cot", None)
-    policy = load_policy(args.run, task=args.task)
+    policy = apply_sampler_arguments(load_policy(args.run, task=args.task), args)
     points = sweep_cot(policy, args.task, cots, episodes=args.episodes, seed=args.seed, **kwargs)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

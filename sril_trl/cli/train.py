@@ -22,6 +22,7 @@ _POLICY_ARGS = {
     "nheads": "nheads", "enc_layers": "enc_layers", "dec_layers": "dec_layers", "ff_dim": "ff_dim",
     "dropout": "dropout", "backbone": "backbone", "cameras": "cameras", "image_size": "image_size",
     "kl_weight": "kl_weight", "pretrained_backbone": "pretrained_backbone",
+    "sampler": "sampler", "inference_steps": "inference_steps",
 }
 #: CLI dest -> TrainConfig field
 _TRAIN_ARGS = ("data", "preset", "obs", "out", "steps", "batch_size", "lr", "lr_backbone", "weight_decay",
@@ -60,6 +61,7 @@ def register(subparsers) -> None:
     p.add_argument("--cameras", nargs="+", help="cameras (pixels; default: the dataset's)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="backbone input size (default 120 160)")
     p.add_argument("--kl-weight", type=float, help="act preset KL weight (default 10)")
+    add_sampler_arguments(p)
     p.add_argument("--val-episodes", type=int, help="held-out validation episodes (default 1)")
     p.add_argument("--val-samples", type=int, help="max validation start steps (default 256)")
     p.add_argument("--eval-every", type=int, help="validation period in steps (default 200)")
@@ -70,6 +72,25 @@ def register(subparsers) -> None:
     p.add_argument("--device", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def add_sampler_arguments(p) -> None:
+    """``--sampler`` / ``--inference-steps`` (diffusion preset), shared with eval, bench and sweep-cot."""
+    p.add_argument("--sampler", choices=("ddpm", "ddim"),
+                   help="diffusion preset: reverse-chain sampler (default ddpm)")
+    p.add_argument("--inference-steps", type=int,
+                   help="diffusion preset: denoising steps per policy call (default 10; 100 = full DDPM)")
+
+
+def apply_sampler_arguments(policy, args):
+    """Override a loaded diffusion policy's sampler with ``--sampler`` / ``--inference-steps`` when given."""
+    sampler, steps = getattr(args, "sampler", None), getattr(args, "inference_steps", None)
+    if sampler is None and steps is None:
+        return policy
+    if not hasattr(policy, "set_sampler"):
+        raise SystemExit(f"--sampler/--inference-steps apply to diffusion policies; {args.run!r} is "
+                         f"preset {policy.config['preset']!r}")
+    return policy.set_sampler(sampler, steps)
 
 
 def config_from_args(args: argparse.Namespace):

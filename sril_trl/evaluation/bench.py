@@ -3,8 +3,10 @@
 Rows (paper Table I): ``act_chunk`` ACT (no integration: open-loop chunks), ``act_te`` ACT (temporal
 ensemble every step), ``sril_no_sil`` SRIL (w/o SIL: the SRIL checkpoint executed like ``act_te``),
 ``sril`` SRIL (ensemble + cognitive offloading); optional ``diffusion`` (Diffusion Policy, open-loop chunks as in
-the paper) and ``diffusion_sril`` (the same checkpoint with offloading). Every stage of the pipeline is cached under the
-output folder (datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes.
+the paper), ``diffusion_te`` (the same checkpoint, temporal ensemble every step) and ``diffusion_sril`` (the same
+checkpoint with ensemble + cognitive offloading). ``BenchConfig.diffusion`` overrides the training settings of the
+diffusion checkpoint (it needs more steps than ACT). Every stage of the pipeline is cached under the output folder
+(datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes.
 
 Examples:
     >>> from sril_trl.evaluation.bench import ROWS
@@ -37,6 +39,7 @@ ROWS = {
     "sril_no_sil": ("sril", "act_te"),
     "sril": ("sril", "sril"),
     "diffusion": ("diffusion", "act_chunk"),
+    "diffusion_te": ("diffusion", "act_te"),
     "diffusion_sril": ("diffusion", "sril"),
 }
 ROW_NAMES = {
@@ -45,6 +48,7 @@ ROW_NAMES = {
     "sril_no_sil": "SRIL (W/O SIL)",
     "sril": "SRIL",
     "diffusion": "Diffusion Policy",
+    "diffusion_te": "Diffusion Policy (TE)",
     "diffusion_sril": "Diffusion Policy + offloading",
 }
 
@@ -68,6 +72,9 @@ class BenchConfig:
     chunk_size: int = 100
     d_model: int = 256
     policy: dict = field(default_factory=dict)
+    #: TrainConfig overrides for the diffusion checkpoint, e.g. {"steps": 9000, "batch_size": 32,
+    #: "policy": {"dec_layers": 4}} ("policy" is merged into ``policy``)
+    diffusion: dict = field(default_factory=dict)
     spam: dict = field(default_factory=dict)
     resimulate: bool = False
     offload: dict = field(default_factory=dict)
@@ -109,12 +116,18 @@ def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path)
     run = cfg.work / "runs" / task / f"{preset}_s{seed}"
     done = run / "done.json"
     if not done.exists():
+        overrides = dict(cfg.diffusion) if preset == "diffusion" else {}
+        policy = dict(cfg.policy, **overrides.pop("policy", {}),
+                      **({"cameras": list(cfg.cameras), "image_size": list(cfg.image_size)}
+                         if cfg.obs == "pixels" else {}))
+        settings = dict(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, chunk_size=cfg.chunk_size,
+                        d_model=cfg.d_model)
+        unknown = set(overrides) - set(settings) - {"weight_decay", "grad_clip", "eval_every", "ckpt_every"}
+        if unknown:
+            raise ValueError(f"BenchConfig.diffusion: unknown training settings {sorted(unknown)}")
         train(TrainConfig(
-            data=str(data), preset=preset, obs=cfg.obs, out=str(run), steps=cfg.steps,
-            batch_size=cfg.batch_size, lr=cfg.lr, chunk_size=cfg.chunk_size, d_model=cfg.d_model,
-            policy=dict(cfg.policy, **({"cameras": list(cfg.cameras), "image_size": list(cfg.image_size)}
-                                      if cfg.obs == "pixels" else {})),
-            seed=seed, task=task, resume=(run / "checkpoint.pt").exists(),
+            data=str(data), preset=preset, obs=cfg.obs, out=str(run), **{**settings, **overrides},
+            policy=policy, seed=seed, task=task, resume=(run / "checkpoint.pt").exists(),
         ))
         atomic_write_json({"finished": time.strftime("%Y-%m-%dT%H:%M:%S")}, done)
     return run

@@ -52,6 +52,10 @@ class TimedPolicy(TensorDictModuleBase):
         return out
 
 
+#: policy settings copied into every evaluation report (the sampler decides a diffusion policy's results)
+REPORTED_POLICY_CONFIG = ("preset", "obs", "chunk_size", "sampler", "inference_steps")
+
+
 def make_eval_env(policy, task: str, variant: str, *, max_steps: int | None = None,
                   video_size: tuple[int, int] | None = None, **offload_kwargs) -> TransformedEnv:
     """The policy's env (its observation config) wrapped in the variant's :class:`SRILOffload`."""
@@ -126,7 +130,7 @@ def evaluate(
 ) -> dict:
     """Evaluate ``policy`` on ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``).
 
-    Returns ``{"task", "variant", "offload", "episodes": [per-episode dicts], "summary": {...}}``;
+    Returns ``{"task", "variant", "offload", "policy", "episodes": [per-episode dicts], "summary": {...}}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
     episode as MP4/GIF (rendered from the ``top`` camera; offloaded steps repeat the last frame).
     """
@@ -152,6 +156,7 @@ def evaluate(
         "task": task,
         "variant": variant,
         "offload": offload,
+        "policy": {k: policy.config[k] for k in REPORTED_POLICY_CONFIG if k in policy.config},
         "seeds": [seed, seed + episodes - 1],
         "episodes": [r.to_dict() for r in results],
         "summary": aggregate(results, task_obj.columns),

@@ -4,7 +4,8 @@ A chunk-level denoiser over normalized action chunks ``[K, 14]`` (joint position
 the ``sril`` preset's observation encoder (state mode: the MLP token of qpos/qvel/eeft, the
 ``last_action`` token and the ``env_state`` token; pixel mode: the ResNet feature tokens with their
 2D sine embedding), trained with the epsilon-prediction DDPM objective (masked over
-``action_is_pad``) and sampled with DDIM (default, 10 steps) or DDPM (100 steps). The policy writes
+``action_is_pad``) and sampled by DDPM ancestral steps (default: 10 steps ``T // 10`` apart) or DDIM.
+The policy writes
 ``("vla_action", "chunk")`` ``[*B, K, 14]`` in physical units like the other presets, so
 :class:`~sril_trl.transforms.offload.SRILOffload` and the evaluation run it unchanged.
 
@@ -23,6 +24,13 @@ same seed gives the same chunks; the noise is drawn on the CPU, so also the same
 from torch's global RNG (``torch.manual_seed(seed)`` before the call fixes it). DDIM (eta = 0) is
 deterministic given the initial noise; DDPM draws fresh noise at every step from the same source.
 
+Why DDPM by default: on the same transfer-cube checkpoint (``benchmarks/diffusion_samplers.py``),
+DDIM's deterministic chain misses the demonstrated chunks by 2.3x (10 steps) to 4.6x (100 steps)
+the error of DDPM's stochastic one, and solves 0/20 episodes where DDPM-10 solves 14/20; with an
+exact (oracle) denoiser both agree (``tests/test_diffusion.py``), so the gap is the learned
+denoiser's error, which DDPM's fresh noise keeps correcting (Karras et al., 2022, sec. 4) while
+DDIM's ODE carries it to the end.
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
@@ -35,7 +43,7 @@ Examples:
     >>> a = policy.set_seed(0)(td.clone())["vla_action", "chunk"]
     >>> b = policy.set_seed(0)(td.clone())["vla_action", "chunk"]
     >>> a.shape, torch.equal(a, b), policy.sampler, policy.inference_steps
-    (torch.Size([2, 4, 14]), True, 'ddim', 5)
+    (torch.Size([2, 4, 14]), True, 'ddpm', 5)
 """
 from __future__ import annotations
 
@@ -63,8 +71,8 @@ __all__ = [
 
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 SAMPLERS = ("ddim", "ddpm")
-#: inference steps when not given: DDIM's few-step default; DDPM runs every training timestep
-DEFAULT_DDIM_STEPS = 10
+#: inference steps when not given (either sampler): a chain of 10 steps T // 10 apart
+DEFAULT_INFERENCE_STEPS = 10
 
 
 def diffusion_config(
@@ -72,7 +80,7 @@ def diffusion_config(
     d_model: int,
     diffusion_steps: int = 100,
     inference_steps: int | None = None,
-    sampler: str = "ddim",
+    sampler: str = "ddpm",
     beta_schedule: str = "squaredcos_cap_v2",
     clip_sample: float | None = 6.0,
 ) -> dict:
@@ -81,9 +89,12 @@ def diffusion_config(
     Args:
         d_model: the transformer width (must be even: sinusoidal timestep embedding).
         diffusion_steps: training timesteps T of the DDPM forward process (Chi et al.: 100).
-        inference_steps: denoising steps at inference, in ``[1, T]`` (default: 10 for DDIM, T for
-            DDPM); the timesteps are ``T // S`` apart, starting at 0 (diffusers' "leading" spacing).
-        sampler: ``"ddim"`` (deterministic, eta = 0) or ``"ddpm"`` (ancestral, fixed-small variance).
+        inference_steps: denoising steps S at inference, in ``[1, T]`` (default 10; ``T`` runs the
+            full DDPM chain); the timesteps are ``T // S`` apart, starting at 0 (diffusers'
+            "leading" spacing).
+        sampler: ``"ddpm"`` (ancestral: each step samples the DDPM posterior
+            ``q(x_t' | x_t, x0_pred)`` between the chain's timesteps, fixed-small variance; with
+            ``S < T`` this is DDIM with eta = 1) or ``"ddim"`` (deterministic, eta = 0).
         beta_schedule: ``"squaredcos_cap_v2"`` (Nichol & Dhariwal's cosine, Chi et al.'s choice) or
             ``"linear"`` (DDPM's 1e-4 .. 0.02).
         clip_sample: at each step the predicted clean chunk is clipped to ``[-clip, clip]`` in
@@ -94,8 +105,8 @@ def diffusion_config(
             disables it.
 
     Examples:
-        >>> diffusion_config(d_model=32, sampler="ddpm")["inference_steps"]
-        100
+        >>> diffusion_config(d_model=32)["sampler"], diffusion_config(d_model=32, sampler="ddim")["inference_steps"]
+        ('ddpm', 10)
         >>> diffusion_config(d_model=32, inference_steps=0)
         Traceback (most recent call last):
         ...
@@ -108,7 +119,7 @@ def diffusion_config(
     if isinstance(diffusion_steps, bool) or not isinstance(diffusion_steps, int) or diffusion_steps < 2:
         raise ValueError(f"diffusion_steps must be an int >= 2, got {diffusion_steps!r}")
     if inference_steps is None:
-        inference_steps = min(DEFAULT_DDIM_STEPS, diffusion_steps) if sampler == "ddim" else diffusion_steps
+        inference_steps = min(DEFAULT_INFERENCE_STEPS, diffusion_steps)
     if (isinstance(inference_steps, bool) or not isinstance(inference_steps, int)
             or not 1 <= inference_steps <= diffusion_steps):
         raise ValueError(
@@ -182,7 +193,7 @@ class NoiseScheduler(nn.Module):
         ratio = self.num_train_timesteps // inference_steps
         return [(i * ratio, (i - 1) * ratio) for i in reversed(range(inference_steps))]
 
-    def step(self, eps: torch.Tensor, t: int, t_prev: int, x: torch.Tensor, *, sampler: str = "ddim",
+    def step(self, eps: torch.Tensor, t: int, t_prev: int, x: torch.Tensor, *, sampler: str = "ddpm",
              clip_sample: float | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
         """One reverse step ``x_t -> x_{t_prev}`` given the predicted noise ``eps``."""
         abar_t = self._alphas_cumprod[t]
@@ -285,12 +296,10 @@ class DiffusionPolicy(ChunkPolicy):
     def set_sampler(self, sampler: str | None = None, inference_steps: int | None = None) -> DiffusionPolicy:
         """Change the inference sampler and/or step count (no retraining; saved with the config).
 
-        ``inference_steps=None`` keeps the current count when the sampler is unchanged, else takes
-        the new sampler's default (10 for DDIM, ``diffusion_steps`` for DDPM).
+        ``None`` keeps the current value.
         """
         sampler = self.sampler if sampler is None else sampler
-        if inference_steps is None and sampler == self.sampler:
-            inference_steps = self.inference_steps
+        inference_steps = self.inference_steps if inference_steps is None else inference_steps
         cfg = diffusion_config(d_model=self.config["d_model"], diffusion_steps=self.config["diffusion_steps"],
                                inference_steps=inference_steps, sampler=sampler,
                                beta_schedule=self.config["beta_schedule"], clip_sample=self.module.clip_sample)

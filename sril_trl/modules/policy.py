@@ -383,7 +383,7 @@ def make_policy(
     task: str | None = None,
     diffusion_steps: int = 100,
     inference_steps: int | None = None,
-    sampler: str = "ddim",
+    sampler: str = "ddpm",
     beta_schedule: str = "squaredcos_cap_v2",
     clip_sample: float | None = 6.0,
 ) -> ChunkPolicy:
