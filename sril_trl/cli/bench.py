@@ -31,7 +31,7 @@ def register(sub) -> None:
     p.add_argument("--d-model", type=int, default=256)
     p.add_argument("--policy", type=json.loads, default={}, help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\'')
     p.add_argument("--diffusion", type=json.loads, default={},
-                   help='JSON training overrides for the diffusion rows, e.g. \'{"steps": 9000, "batch_size": 32, '
+                   help='JSON training overrides for the diffusion rows, e.g. \'{"steps": 18000, "batch_size": 32, '
                         '"policy": {"dec_layers": 4}}\'')
     p.add_argument("--spam", type=json.loads, default={}, help='JSON SPAMDownsample kwargs, e.g. \'{"fm": 5}\'')
     p.add_argument("--spam-resimulate", action="store_true",

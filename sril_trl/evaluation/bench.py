@@ -72,7 +72,7 @@ class BenchConfig:
     chunk_size: int = 100
     d_model: int = 256
     policy: dict = field(default_factory=dict)
-    #: TrainConfig overrides for the diffusion checkpoint, e.g. {"steps": 9000, "batch_size": 32,
+    #: TrainConfig overrides for the diffusion checkpoint, e.g. {"steps": 18000, "batch_size": 32,
     #: "policy": {"dec_layers": 4}} ("policy" is merged into ``policy``)
     diffusion: dict = field(default_factory=dict)
     spam: dict = field(default_factory=dict)
@@ -278,7 +278,9 @@ def _plot(summary: dict, path: Path) -> None:
     for ax, title in zip(axes, ("success rate", "loop time to success (s)")):
         ax.set_xticks([i + 0.4 - width / 2 for i in range(len(tasks))], tasks)
         ax.set_title(title)
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
+    # below the bars: with 5+ rows a legend inside the axes covers them
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.06 * ((len(labels) + 2) // 3) + 0.02, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -25,7 +25,7 @@ from torch's global RNG (``torch.manual_seed(seed)`` before the call fixes it). 
 deterministic given the initial noise; DDPM draws fresh noise at every step from the same source.
 
 Why DDPM by default: on the same transfer-cube checkpoint (``benchmarks/diffusion_samplers.py``),
-DDIM's deterministic chain misses the demonstrated chunks by 2.3x (10 steps) to 4.6x (100 steps)
+DDIM's deterministic chain misses the demonstrated chunks by 2.2x (10 steps) to 4.6x (100 steps)
 the error of DDPM's stochastic one, and solves 0/20 episodes where DDPM-10 solves 14/20; with an
 exact (oracle) denoiser both agree (``tests/test_diffusion.py``), so the gap is the learned
 denoiser's error, which DDPM's fresh noise keeps correcting (Karras et al., 2022, sec. 4) while
