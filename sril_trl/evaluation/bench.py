@@ -117,9 +117,8 @@ def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path)
     done = run / "done.json"
     if not done.exists():
         overrides = dict(cfg.diffusion) if preset == "diffusion" else {}
-        policy = dict(cfg.policy, **overrides.pop("policy", {}),
-                      **({"cameras": list(cfg.cameras), "image_size": list(cfg.image_size)}
-                         if cfg.obs == "pixels" else {}))
+        pixels = {"cameras": list(cfg.cameras), "image_size": list(cfg.image_size)} if cfg.obs == "pixels" else {}
+        policy = {**cfg.policy, **overrides.pop("policy", {}), **pixels}
         settings = dict(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, chunk_size=cfg.chunk_size,
                         d_model=cfg.d_model)
         unknown = set(overrides) - set(settings) - {"weight_decay", "grad_clip", "eval_every", "ckpt_every"}
