@@ -25,7 +25,7 @@ import time
 import torch
 
 from sril_trl import keys
-from sril_trl.data import load_demos
+from sril_trl.data import load_episodes
 from sril_trl.evaluation import evaluate
 from sril_trl.modules import load_policy
 from sril_trl.train import ChunkDataset
@@ -66,8 +66,7 @@ def main() -> None:
     policy = load_policy(args.run)
     if not hasattr(policy, "set_sampler"):
         raise SystemExit(f"{args.run} is a {policy.config['preset']!r} policy, not a diffusion one")
-    rb = load_demos(args.data)
-    data = rb.storage[: len(rb)]
+    data = load_episodes(args.data)
     task = args.task or policy.task
     if task is None:
         raise SystemExit(f"{args.run} records no task: pass --task")
@@ -85,12 +84,12 @@ def main() -> None:
     machine = f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}"
     print(f"checkpoint {args.run} ({task}), {args.states} dataset states, {args.episodes} episodes; {machine}\n")
     stages = list(rows[0].get("stage_rates", {}))
-    print("| sampler | steps | chunk L1 | L1 first 10 | ms / call | " + " | ".join(stages) + " |")
-    print("|---|---:|---:|---:|---:|" + "---:|" * len(stages))
+    print("| " + " | ".join(["sampler", "steps", "chunk L1", "L1 first 10", "ms / call", *stages]) + " |")
+    print("|---|" + "---:|" * (4 + len(stages)))
     for r in rows:
-        rates = " | ".join(f"{100 * r['stage_rates'][s]:.0f}%" for s in stages)
-        print(f"| {r['sampler']} | {r['steps']} | {r['chunk_l1']:.4f} | {r['chunk_l1_first10']:.4f} | "
-              f"{1000 * r['latency_s']:.1f} | {rates} |")
+        cells = [r["sampler"], r["steps"], f"{r['chunk_l1']:.4f}", f"{r['chunk_l1_first10']:.4f}",
+                 f"{1000 * r['latency_s']:.1f}", *(f"{100 * r['stage_rates'][s]:.0f}%" for s in stages)]
+        print("| " + " | ".join(str(c) for c in cells) + " |")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"run": args.run, "data": args.data, "machine": machine, "rows": rows}, f, indent=1)

@@ -16,7 +16,6 @@ from sril_trl.modules import (
     DiffusionPolicy,
     MaskedDiffusionLoss,
     NoiseScheduler,
-    compute_stats,
     identity_stats,
     load_policy,
     make_loss,
@@ -29,16 +28,6 @@ from sril_trl.modules import (
 K = 5
 T = 100
 TINY = dict(chunk_size=K, d_model=32, nheads=4, enc_layers=1, dec_layers=2, image_size=(24, 32))
-
-
-@pytest.fixture(scope="module")
-def data():
-    return synthetic_dataset([8, 9], cameras=("top",), image_size=(24, 32), seed=3)
-
-
-@pytest.fixture(scope="module")
-def stats(data):
-    return compute_stats(data)
 
 
 def tiny(obs="state", stats=None, **kw):

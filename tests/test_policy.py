@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from sril_trl import keys
-from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.modules import (
     PAPER_CONFIG,
     FrozenBatchNorm2d,
@@ -26,16 +25,6 @@ STATE_KEYS = {
     "sril": [keys.QPOS, keys.QVEL, keys.EEFT, keys.LAST_ACTION],
     "act": [keys.QPOS],
 }
-
-
-@pytest.fixture(scope="module")
-def data():
-    return synthetic_dataset([8, 9], cameras=("top",), image_size=(24, 32), seed=3)
-
-
-@pytest.fixture(scope="module")
-def stats(data):
-    return compute_stats(data)
 
 
 def tiny(preset, obs="state", stats=None, **kw):

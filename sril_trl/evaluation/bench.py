@@ -121,15 +121,17 @@ def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path)
         policy = {**cfg.policy, **overrides.pop("policy", {}), **pixels}
         settings = dict(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, chunk_size=cfg.chunk_size,
                         d_model=cfg.d_model)
-        unknown = set(overrides) - set(settings) - {"weight_decay", "grad_clip", "eval_every", "ckpt_every"}
-        if unknown:
-            raise ValueError(f"BenchConfig.diffusion: unknown training settings {sorted(unknown)}")
         train(TrainConfig(
             data=str(data), preset=preset, obs=cfg.obs, out=str(run), **{**settings, **overrides},
             policy=policy, seed=seed, task=task, resume=(run / "checkpoint.pt").exists(),
         ))
         atomic_write_json({"finished": time.strftime("%Y-%m-%dT%H:%M:%S")}, done)
     return run
+
+
+#: the TrainConfig fields ``BenchConfig.diffusion`` may override ("policy" is merged into ``policy``)
+DIFFUSION_OVERRIDES = ("steps", "batch_size", "lr", "chunk_size", "d_model", "weight_decay", "grad_clip",
+                       "eval_every", "ckpt_every", "policy")
 
 
 def _offload_kwargs(cfg: BenchConfig, task: str, mode: str) -> dict:
@@ -146,6 +148,9 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
     unknown = set(cfg.variants) - set(ROWS)
     if unknown:
         raise ValueError(f"unknown variants {sorted(unknown)}; expected some of {list(ROWS)}")
+    unknown = set(cfg.diffusion) - set(DIFFUSION_OVERRIDES)
+    if unknown:
+        raise ValueError(f"BenchConfig.diffusion: unknown training settings {sorted(unknown)}")
     cfg.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for task in cfg.tasks:
