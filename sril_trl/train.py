@@ -44,6 +44,7 @@ from tqdm.auto import tqdm
 
 from sril_trl import keys
 from sril_trl.data.demos import atomic_write_json
+from sril_trl.envs.control import ServoGains
 from sril_trl.modules import (
     CHECKPOINT_NAME,
     PAPER_CONFIG,
@@ -82,6 +83,9 @@ class TrainConfig:
             fixed validation start steps (evenly spaced).
         eval_every, ckpt_every, log_every: periods in steps.
         task: the task name saved in the checkpoint (default: the dataset's meta.json).
+        gains: the servos the policy is meant to run on, saved in the checkpoint (a preset name or a
+            mapping, :class:`~sril_trl.envs.control.ServoGains`; default: the dataset's ``"gains"``, i.e. the
+            servos its demonstrations were recorded or re-simulated with, else ``"stock"``).
         device: torch device; progress: show a tqdm bar; resume: continue ``out/checkpoint.pt``.
     """
 
@@ -106,6 +110,7 @@ class TrainConfig:
     log_every: int = 20
     seed: int = 0
     task: str | None = None
+    gains: Any = None
     device: str = "cpu"
     progress: bool = True
     resume: bool = False
@@ -129,6 +134,8 @@ class TrainConfig:
         elif d["data"] is not None:
             d["data"] = str(d["data"])
         d["policy"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["policy"].items()}
+        if isinstance(d["gains"], ServoGains):
+            d["gains"] = d["gains"].to_dict()
         return d
 
 
@@ -348,6 +355,7 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     if resumed is not None:
         _check_resume(cfg, policy_kwargs, resumed["config"])
     task = cfg.task or meta.get("task")
+    gains = ServoGains.resolve(cfg.gains if cfg.gains is not None else meta.get("gains"))
 
     train_idx, val_idx = _split_episodes(flat, cfg.val_episodes, cfg.seed)
     seg, seg_last = episode_segments(flat)
@@ -395,7 +403,8 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     atomic_write_json(cfg.to_json(), out / "config.json")
 
     def checkpoint(path: Path, resumable: bool = True) -> None:
-        extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir)
+        extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir,
+                     gains=gains.to_dict())
         if resumable:
             extra.update(optimizer=optim.state_dict(),
                          rng={"sampler": gen.get_state(), "torch": torch.get_rng_state()})

@@ -524,7 +524,7 @@ def test_from_policy():
         (dict(mced=5), r"mced must be in \[1, 4\]"),
         (dict(mced=0), r"mced must be in \[1, 4\]"),
         (dict(mode="fast"), r"unknown mode 'fast'"),
-        (dict(action_std=[1.0] * 13), r"action_std must have action_dim=14 values"),
+        (dict(action_std=[1.0] * 13), r"action_std must have cor_dims=14 \(or action_dim=14\) values"),
         (dict(action_std=[1.0] * 13 + [0.0]), r"action_std must be finite and > 0"),
         (dict(chunk_dim=7), r"chunk_dim must be >= 14"),
         (dict(m=float("nan")), r"m must be finite"),

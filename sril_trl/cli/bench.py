@@ -34,8 +34,16 @@ def register(sub) -> None:
                    help='JSON training overrides for the diffusion rows, e.g. \'{"steps": 18000, "batch_size": 32, '
                         '"policy": {"dec_layers": 4}}\'')
     p.add_argument("--spam", type=json.loads, default={}, help='JSON SPAMDownsample kwargs, e.g. \'{"fm": 5}\'')
-    p.add_argument("--spam-resimulate", action="store_true",
-                   help="train SRIL on the simulator's replays of the SPAM demos (see sril downsample --resimulate)")
+    p.add_argument("--resimulate", "--spam-resimulate", dest="resimulate", action="store_true",
+                   help="train SRIL on the simulator's replays of the accelerated demos, on each --gains setting "
+                   "(see sril downsample --resimulate; needed for non-stock servos)")
+    p.add_argument("--downsample", type=_strs, default=["spam"],
+                   help="demo accelerations of the SRIL checkpoints: spam, strideN, entropy (default: spam)")
+    p.add_argument("--gains", type=_strs, default=["stock"],
+                   help="servo settings, each run by every row: stock, high or arm=A;damping=D... (default: stock)")
+    p.add_argument("--calibrate", action="store_true",
+                   help="the sril row uses COT/MCOD picked on validation seeds (sril calibrate) per checkpoint")
+    p.add_argument("--calibrate-episodes", type=int, default=20, help="validation episodes per calibration setting")
     p.add_argument("--offload", type=json.loads, default={}, help='JSON SRILOffload kwargs for the sril row')
     p.add_argument("--task-offload", type=json.loads, default={},
                    help='JSON per-task SRILOffload kwargs, e.g. \'{"transfer_cube": {"cot": 0.8}}\'')
@@ -51,7 +59,9 @@ def config_from_args(args):
         name=args.name, tasks=args.tasks, variants=args.variants, obs=args.obs, train_seeds=args.train_seeds,
         demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, chunk_size=args.chunk_size, d_model=args.d_model,
-        policy=args.policy, diffusion=args.diffusion, spam=args.spam, resimulate=args.spam_resimulate, offload=args.offload, task_offload=args.task_offload,
+        policy=args.policy, diffusion=args.diffusion, spam=args.spam, resimulate=args.resimulate,
+        downsample=args.downsample, gains=[g.replace(";", ",") for g in args.gains], calibrate=args.calibrate,
+        calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
         root=args.root, cache=args.cache,
     )
 

@@ -1,8 +1,5 @@
-"""``sril downsample``: SPAM-downsample a recorded demo dataset into a new dataset.
-
-Reads ``--data`` with :func:`sril_trl.data.load_demos`, fits :class:`SPAMDownsample` on it,
-writes the downsampled episodes to ``--out`` with :func:`sril_trl.data.save_demos`, the source
-meta extended by ``{"spam": {"params", "kept_ratio", "kept", "original", "episodes"}}``.
+"""``sril downsample``: accelerate a recorded demo dataset (SPAM, a fixed stride, or entropy-guided) into a
+new dataset, optionally re-simulated on chosen servos (:func:`sril_trl.data.accelerate.downsample_dataset`).
 
 :func:`add_spam_arguments` and :func:`spam_from_args` are shared with ``sril record --spam``.
 
@@ -24,9 +21,10 @@ import argparse
 import logging
 from pathlib import Path
 
+from sril_trl.envs.control import parse_gains
 from sril_trl.transforms.spam import SPAMDownsample
 
-__all__ = ["register", "run", "downsample_dataset", "add_spam_arguments", "spam_from_args", "parse_weights"]
+__all__ = ["register", "run", "add_spam_arguments", "spam_from_args", "parse_weights", "add_gains_argument"]
 
 logger = logging.getLogger(__name__)
 
@@ -72,76 +70,62 @@ def spam_from_args(args: argparse.Namespace, *, prefix: str = "") -> SPAMDownsam
     )
 
 
+def gains_type(text: str):
+    """argparse type of ``--gains``: a preset name or ``arm=3,gripper=3,damping=0.01,force=3``."""
+    try:
+        return parse_gains(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_gains_argument(parser: argparse.ArgumentParser, default="stock", help_text: str | None = None) -> None:
+    parser.add_argument(
+        "--gains", type=gains_type, default=default,
+        help=help_text or "servos: stock, high (kp x3, damping 0.01 s, force limits x3) or "
+        "arm=A,gripper=G,damping=D,force=F (default: %(default)s)",
+    )
+
+
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "downsample",
-        help="SPAM-downsample a demo dataset",
-        description="SPAM-downsample a recorded demo dataset (SRIL eq. 4-8) into a new dataset.",
+        help="accelerate a demo dataset (SPAM, stride, entropy-guided)",
+        description="Accelerate a recorded demo dataset into a new dataset: SPAM (SRIL eq. 4-8), every N-th "
+        "target, or entropy-guided (DemoSpeedup-style, with an ACT proxy checkpoint).",
     )
     parser.add_argument("--data", required=True, type=Path, help="source dataset directory")
     parser.add_argument("--out", required=True, type=Path, help="output dataset directory")
+    parser.add_argument("--method", default="spam",
+                        help="spam, strideN (e.g. stride3) or entropy (default: %(default)s)")
+    parser.add_argument("--proxy", default=None, help="entropy: ACT run dir trained on the raw demos")
     parser.add_argument("--plot", type=Path, default=None,
-                        help="save a Fig.2-style PNG of the first episode's profile here")
+                        help="save a Fig.2-style PNG of the first episode's SPAM profile here")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--resimulate", action="store_true",
-                        help="replay the kept targets in the simulator and train on what it observes "
-                        "(drops episodes that no longer succeed)")
+                        help="replay the kept targets in the simulator (on --gains) and train on what it "
+                        "observes (drops episodes that no longer succeed)")
+    add_gains_argument(parser, default=None,
+                       help_text="servos of the re-simulation (default: the dataset's): stock, high or "
+                       "arm=A,gripper=G,damping=D,force=F")
     add_spam_arguments(parser)
     parser.set_defaults(func=run)
 
 
-def downsample_dataset(
-    data_dir: Path, out: Path, spam: SPAMDownsample, *, plot: Path | None = None, overwrite: bool = False,
-    resimulate: bool = False,
-) -> dict:
-    """Fit ``spam`` on the dataset ``data_dir``, write the downsampled dataset ``out``; the summary.
-
-    ``resimulate``: replace each downsampled episode by the simulator's replay of its kept targets
-    (:func:`sril_trl.data.resimulate.resimulate_demos`), dropping those that no longer succeed.
-    """
-    from sril_trl.data import load_demos, load_meta, save_demos
-
-    if Path(out).resolve() == Path(data_dir).resolve():
-        raise SystemExit("sril downsample: --out must differ from --data")
-    data = load_demos(data_dir)[:]
-    data = data.exclude("index")  # storage indices of a source buffer, meaningless in the output
-    meta = dict(load_meta(data_dir))
-    spam.fit(data)
-    summary = spam.summary(data)
-    for ep in summary["episodes"]:
-        logger.info("episode %d: kept %d / %d steps (%.1f%%)",
-                    ep["episode"], ep["kept"], ep["original"], 100 * ep["ratio"])
-    logger.info("overall: kept %d / %d steps (%.1f%%) over %d episodes", summary["kept"],
-                summary["original"], 100 * summary["kept_ratio"], len(summary["episodes"]))
-    meta["spam"] = {"params": spam.params(), **summary}
-    meta["source"] = str(data_dir)
-    downsampled = spam.downsample(data)
-    if resimulate:
-        from sril_trl.data.resimulate import resimulate_demos
-
-        downsampled, report = resimulate_demos(
-            downsampled, meta["task"], obs=meta.get("obs", "state"), cameras=meta.get("cameras") or ("top",),
-            image_size=tuple(meta.get("image_size", (480, 640))), progress=True,
-        )
-        meta["spam"]["resimulated"] = report
-        logger.info("resimulated: %d / %d downsampled episodes still succeed", report["kept"], report["episodes"])
-    save_demos(downsampled, out, meta, overwrite=overwrite)
-    logger.info("wrote %s", out)
-    if plot is not None and summary["episodes"]:
-        first = summary["episodes"][0]["episode"]
-        episode = data[(data.get(spam.episode_key).reshape(-1) == first)]
-        spam.plot(episode, plot, title=f"SPAM: episode {first} of {data_dir}")
-        logger.info("saved %s", plot)
-    return summary
-
-
 def run(args: argparse.Namespace) -> int:
+    from sril_trl.data.accelerate import downsample_dataset, make_accelerator
+
     try:
-        spam = spam_from_args(args)
+        if args.method == "spam":
+            method = spam_from_args(args)
+        else:
+            method = make_accelerator(args.method, proxy=args.proxy)
     except ValueError as err:
         raise SystemExit(f"sril downsample: {err}") from None
-    summary = downsample_dataset(args.data, args.out, spam, plot=args.plot, overwrite=args.overwrite,
-                                 resimulate=args.resimulate)
-    print(f"{args.out}: kept {summary['kept']} / {summary['original']} steps "
+    try:
+        summary = downsample_dataset(args.data, args.out, method, plot=args.plot, overwrite=args.overwrite,
+                                     resimulate=args.resimulate, gains=args.gains)
+    except (ValueError, FileExistsError) as err:
+        raise SystemExit(f"sril downsample: {err}") from None
+    print(f"{args.out}: {args.method} kept {summary['kept']} / {summary['original']} steps "
           f"({100 * summary['kept_ratio']:.1f}%) of {len(summary['episodes'])} episodes")
     return 0

@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
+
+logger = logging.getLogger(__name__)
 
 
 def add_offload_arguments(p) -> None:
@@ -29,7 +32,16 @@ def register(sub) -> None:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--video", default=None, help="save the first episode as .mp4 or .gif")
     p.add_argument("--out", default=None, help="JSON report path")
+    from sril_trl.cli.downsample import add_gains_argument
+
+    add_gains_argument(p, default=None, help_text="servos (default: the checkpoint's): stock, high or "
+                       "arm=A,gripper=G,damping=D,force=F")
+    p.add_argument("--feedforward", action="store_true",
+                   help="execute the chunk's velocities too (velocity feed-forward, control=joint_velocity; "
+                   "sril preset, servos with damping > 0)")
     add_offload_arguments(p)
+    p.add_argument("--no-calibration", action="store_true",
+                   help="sril variant: ignore RUN/calibration.json (sril calibrate) and use the mode's defaults")
     add_sampler_arguments(p)
     p.set_defaults(func=run)
 
@@ -50,9 +62,19 @@ def run(args) -> int:
     from sril_trl.evaluation import evaluate
     from sril_trl.modules import load_policy
 
+    from sril_trl.evaluation.calibrate import load_calibration
+    from sril_trl.evaluation.rollout import policy_gains
+
     policy = apply_sampler_arguments(load_policy(args.run, task=args.task), args)
+    kwargs = offload_kwargs(args)
+    if args.variant == "sril" and not args.no_calibration and not {"cot", "mcod"} & set(kwargs):
+        calibrated = load_calibration(args.run, args.task, policy_gains(policy, args.gains))
+        if calibrated:
+            logger.info("using %s's calibration: cot %s, mcod %s", args.run, calibrated["cot"], calibrated["mcod"])
+            kwargs.update(calibrated)
     report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
-                      max_steps=args.max_steps, video=args.video, **offload_kwargs(args))
+                      max_steps=args.max_steps, video=args.video, gains=args.gains,
+                      feedforward=args.feedforward, **kwargs)
     report["checkpoint"] = str(args.run)
     print(format_summary(report))
     if args.out:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from sril_trl.cli.downsample import add_spam_arguments, downsample_dataset, spam_from_args
+from sril_trl.cli.downsample import add_gains_argument, add_spam_arguments, spam_from_args
 
 logger = logging.getLogger(__name__)
 
@@ -29,6 +29,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--overwrite", action="store_true")
+    add_gains_argument(p, help_text="servos the joint replays run on: stock, high or arm=A,gripper=G,damping=D,"
+                       "force=F (default: %(default)s)")
     p.add_argument(
         "--spam-out", default=None,
         help="also write a SPAM-downsampled copy of the dataset to this folder (see `sril downsample`)",
@@ -51,12 +53,15 @@ def run(args) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         overwrite=args.overwrite,
+        gains=args.gains,
     )
     print(
         f"{args.out}: {meta['episodes']} demos of {args.task}, expert success rate "
         f"{100 * meta['expert_success_rate']:.1f}% ({meta['episodes']}/{meta['attempts']} attempts)"
     )
     if args.spam_out:
+        from sril_trl.data.accelerate import downsample_dataset
+
         summary = downsample_dataset(
             Path(args.out), Path(args.spam_out), spam_from_args(args, prefix="spam-"),
             plot=args.spam_plot and Path(args.spam_plot), overwrite=args.overwrite,

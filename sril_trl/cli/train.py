@@ -27,7 +27,7 @@ _POLICY_ARGS = {
 #: CLI dest -> TrainConfig field
 _TRAIN_ARGS = ("data", "preset", "obs", "out", "steps", "batch_size", "lr", "lr_backbone", "weight_decay",
                "grad_clip", "chunk_size", "d_model", "paper", "val_episodes", "val_samples", "eval_every",
-               "ckpt_every", "log_every", "seed", "task", "device")
+               "ckpt_every", "log_every", "seed", "task", "gains", "device")
 
 
 def register(subparsers) -> None:
@@ -69,6 +69,11 @@ def register(subparsers) -> None:
     p.add_argument("--log-every", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--task", help="task name saved with the policy (default: the dataset's)")
+    from sril_trl.cli.downsample import gains_type
+
+    p.add_argument("--gains", type=gains_type,
+                   help="servos the policy is meant for, saved with it (default: the dataset's): stock, high "
+                   "or arm=A,gripper=G,damping=D,force=F")
     p.add_argument("--device", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

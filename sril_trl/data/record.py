@@ -36,7 +36,7 @@ logger = logging.getLogger(__name__)
 PROGRESS_FILE = "progress.json"
 
 
-def _config(task, obs, cameras, image_size, seed, max_steps) -> dict:
+def _config(task, obs, cameras, image_size, seed, max_steps, gains) -> dict:
     return {
         "task": task,
         "obs": obs,
@@ -46,6 +46,7 @@ def _config(task, obs, cameras, image_size, seed, max_steps) -> dict:
         "max_steps": max_steps,
         "dt": keys.DT,
         "control": "joint",
+        "gains": gains.to_dict(),
     }
 
 
@@ -62,22 +63,26 @@ def record_demos(
     max_attempts: int | None = None,
     overwrite: bool = False,
     progress: bool = True,
+    gains="stock",
 ) -> dict:
-    """Record ``episodes`` successful scripted demos of ``task`` into the dataset ``out``.
+    """Record ``episodes`` successful scripted demos of ``task`` into the dataset ``out``, replayed on the
+    servos ``gains`` (a preset name or a mapping, :class:`~sril_trl.envs.control.ServoGains`; recorded in
+    the metadata as ``"gains"``).
 
     Returns the dataset metadata (also in ``out/meta.json``), with the expert success rate
     ``episodes / attempts`` and the seeds kept. Pixel datasets store images for the root observation
     only (the ``next`` images of step t are the root images of step t + 1).
     """
-    from sril_trl.envs import get_task, run_expert
+    from sril_trl.envs import ServoGains, get_task, run_expert
 
+    gains = ServoGains.resolve(gains)
     get_task(task)  # unknown task: fail before anything is written
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
-    config = _config(task, obs, cameras, image_size, seed, max_steps)
+    config = _config(task, obs, cameras, image_size, seed, max_steps, gains)
     max_attempts = max_attempts or 2 * episodes + 10
     partial = out.with_name(out.name + ".partial")
     progress_file = partial / PROGRESS_FILE
@@ -105,7 +110,7 @@ def record_demos(
         index = len(state["kept_seeds"])
         episode, success = run_expert(
             task, episode_seed, obs=obs, cameras=cameras, image_size=image_size,
-            episode=index, max_steps=max_steps,
+            episode=index, max_steps=max_steps, gains=gains,
         )
         state["attempts"] += 1
         if success:

@@ -40,8 +40,10 @@ def resimulate_demos(
     cameras: Sequence[str] = ("top",),
     image_size: tuple[int, int] = (480, 640),
     progress: bool = False,
+    gains="stock",
 ) -> tuple[TensorDictBase, dict]:
-    """Replay every episode's ``action`` sequence; returns (successful replays renumbered, report)."""
+    """Replay every episode's ``action`` sequence on the servos ``gains``; returns (successful replays
+    renumbered, report)."""
     from sril_trl.envs.experts import replay_demonstration
 
     kept, failed = [], []
@@ -50,7 +52,7 @@ def resimulate_demos(
         poses = ep["observation", "env_state"][0].double().numpy()
         replay, ok = replay_demonstration(
             task, ep["action"].double().numpy(), poses, obs=obs, cameras=cameras,
-            image_size=image_size, episode=len(kept),
+            image_size=image_size, episode=len(kept), gains=gains,
         )
         if ok:
             replay.pop(("next", "observation", "image"), None)

@@ -13,9 +13,10 @@ from __future__ import annotations
 from typing import Sequence
 
 from sril_trl.envs.aloha import AlohaEnv
+from sril_trl.envs.control import GAINS_PRESETS, ServoGains, parse_gains
 from sril_trl.envs.tasks import TASKS, Task, get_task
 
-__all__ = ["AlohaEnv", "TASKS", "Task", "get_task", "make_env", "run_expert"]
+__all__ = ["AlohaEnv", "GAINS_PRESETS", "ServoGains", "parse_gains", "TASKS", "Task", "get_task", "make_env", "run_expert"]
 
 
 def make_env(
@@ -29,6 +30,7 @@ def make_env(
     max_steps: int | None = None,
     terminate_on_success: bool = True,
     strict_success: bool = False,
+    gains="stock",
 ) -> AlohaEnv:
     """A TorchRL env of ``task`` (see :class:`AlohaEnv` for the arguments)."""
     return AlohaEnv(
@@ -41,6 +43,7 @@ def make_env(
         max_steps=max_steps,
         terminate_on_success=terminate_on_success,
         strict_success=strict_success,
+        gains=gains,
     )
 
 

@@ -27,11 +27,12 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from sril_trl import keys
+from sril_trl.envs.control import ServoGains, apply_gains
 from sril_trl.envs.scene import compile_physics
 from sril_trl.envs.tasks import Task, get_task
 from sril_trl.envs.tasks.base import ContactSet, MAX_STAGE
 
-__all__ = ["AlohaEnv", "START_ARM_POSE", "gripper_normalize", "gripper_unnormalize"]
+__all__ = ["AlohaEnv", "CONTROLS", "START_ARM_POSE", "gripper_normalize", "gripper_unnormalize"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +44,9 @@ GRIPPER_CLOSE = 0.01844  # puppet finger position, closed
 GRIPPER_OPEN = 0.05800  # puppet finger position, open
 INIT_MOCAP_LEFT = np.array([-0.31718881, 0.5, 0.29525084, 1, 0, 0, 0])
 INIT_MOCAP_RIGHT = np.array([0.31718881, 0.49999888, 0.29525084, 1, 0, 0, 0])
+CONTROLS = ("joint", "joint_velocity", "ee")
+#: bound of the target velocities of ``control="joint_velocity"`` in the action spec (rad/s; gripper: 1/s)
+VELOCITY_LIMIT = 10.0
 SUBSTEPS = 10  # physics steps of 0.002 s per control step of DT = 0.02 s
 ARM_JOINTS = 6
 
@@ -69,8 +73,12 @@ class AlohaEnv(EnvBase):
         cameras: cameras rendered in pixel mode (scene cameras: top, angle, left_pillar, right_pillar,
             front_close, left_wrist, right_wrist).
         image_size: (H, W) of every image.
-        control: ``"joint"`` (action [14]: per arm 6 joint targets + normalized gripper) or ``"ee"``
+        control: ``"joint"`` (action [14]: per arm 6 joint targets + normalized gripper), ``"joint_velocity"``
+            (action [28]: the 14 position targets then their 14 target velocities, fed forward:
+            ``force = kp (q* - q) + kv (qd* - qd)``, needs gains with ``damping > 0``) or ``"ee"``
             (action [16]: per arm mocap xyz, quat and normalized gripper; the scripted experts' mode).
+        gains: the servos, ``"stock"`` (the scene's), ``"high"`` or a mapping of scales; see
+            :class:`~sril_trl.envs.control.ServoGains`.
         seed: seeds the object-pose randomization.
         max_steps: episode length in control steps (default: the task's).
         terminate_on_success: end the episode when stage 4 is reached (else run to the time limit).
@@ -96,13 +104,20 @@ class AlohaEnv(EnvBase):
         max_steps: int | None = None,
         terminate_on_success: bool = True,
         strict_success: bool = False,
+        gains: str | dict | ServoGains = "stock",
     ):
         super().__init__(batch_size=torch.Size([]))
         self.task = get_task(task) if isinstance(task, str) else task
         if obs not in ("state", "pixels"):
             raise ValueError(f"obs must be 'state' or 'pixels', got {obs!r}")
-        if control not in ("joint", "ee"):
-            raise ValueError(f"control must be 'joint' or 'ee', got {control!r}")
+        if control not in CONTROLS:
+            raise ValueError(f"control must be one of {list(CONTROLS)}, got {control!r}")
+        self.gains = ServoGains.resolve(gains)
+        if control == "joint_velocity" and self.gains.damping <= 0:
+            raise ValueError(
+                "control='joint_velocity' feeds target velocities forward through kv = damping x kp and "
+                f"needs gains with damping > 0, got {self.gains}"
+            )
         image_size = tuple(int(s) for s in image_size)
         if len(image_size) != 2 or min(image_size) < 1:
             raise ValueError(f"image_size must be (H, W) with positive sizes, got {image_size}")
@@ -116,7 +131,7 @@ class AlohaEnv(EnvBase):
         self.terminate_on_success = terminate_on_success
         self.strict_success = strict_success
 
-        self.physics = compile_physics(self.task.build_spec(control))
+        self.physics = compile_physics(self.task.build_spec("ee" if control == "ee" else "joint"))
         model = self.physics.model
         known = [model.id2name(i, "camera") for i in range(model.ncam)]
         for cam in self.cameras:
@@ -124,6 +139,7 @@ class AlohaEnv(EnvBase):
                 raise ValueError(f"unknown camera {cam!r} for task {self.task.name}; cameras: {known}")
         self._bound = self.task.bind(self.physics)
         self._finger_actuators = self._finger_actuator_ids()
+        apply_gains(self.physics.model, self.gains, self._finger_actuators)
         self._renderer: mujoco.Renderer | None = None
         self._frames: dict[str, torch.Tensor] = {}
         self._step_count = 0
@@ -170,7 +186,7 @@ class AlohaEnv(EnvBase):
         self.done_spec = Composite(
             {k: Binary(n=1, dtype=torch.bool) for k in ("done", "terminated", "truncated")}
         )
-        if self.control == "joint":
+        if self.control != "ee":
             ctrl_range = self.physics.model.actuator_ctrlrange
             arm = [i for i in range(16) if i not in self._finger_actuators]
             low = np.zeros(14)
@@ -179,8 +195,11 @@ class AlohaEnv(EnvBase):
                 rows = arm[arm_i * ARM_JOINTS : (arm_i + 1) * ARM_JOINTS]
                 low[side : side + ARM_JOINTS] = ctrl_range[rows, 0]
                 high[side : side + ARM_JOINTS] = ctrl_range[rows, 1]
+            if self.control == "joint_velocity":
+                vmax = np.full(14, VELOCITY_LIMIT)
+                low, high = np.concatenate([low, -vmax]), np.concatenate([high, vmax])
             self.action_spec = Bounded(
-                torch.as_tensor(low, dtype=f32), torch.as_tensor(high, dtype=f32), shape=(14,), dtype=f32
+                torch.as_tensor(low, dtype=f32), torch.as_tensor(high, dtype=f32), shape=low.shape, dtype=f32
             )
         else:
             low = torch.tensor([-1, -1, -1, -1, -1, -1, -1, 0] * 2, dtype=f32)
@@ -277,7 +296,7 @@ class AlohaEnv(EnvBase):
             data = self.physics.data
             data.qpos[:16] = START_ARM_POSE
             data.qpos[self._bound.object_qpos_adr] = poses
-            if self.control == "joint":
+            if self.control != "ee":
                 data.ctrl[:] = START_ARM_POSE
             else:
                 data.mocap_pos[0], data.mocap_quat[0] = INIT_MOCAP_LEFT[:3], INIT_MOCAP_LEFT[3:]
@@ -292,7 +311,10 @@ class AlohaEnv(EnvBase):
 
     def _apply_action(self, action: np.ndarray) -> None:
         data = self.physics.data
-        if self.control == "joint":
+        if self.control == "joint_velocity":
+            # ctrl = q* + (kv / kp) qd*: with bias -kp q - kv qd the force is kp (q* - q) + kv (qd* - qd)
+            action = action[:14] + self.gains.damping * action[14:]
+        if self.control != "ee":
             left, right = action[:7], action[7:]
             gl, gr = gripper_unnormalize(left[6]), gripper_unnormalize(right[6])
             data.ctrl[:] = np.concatenate([left[:6], [gl, -gl], right[:6], [gr, -gr]])
@@ -321,8 +343,8 @@ class AlohaEnv(EnvBase):
             logger.warning("physics fault in %s at step %d: %s", self.task.name, self._step_count, err)
             fault = True
         self._step_count += 1
-        if self.control == "joint":
-            self._last_action = action
+        if self.control != "ee":
+            self._last_action = action[:14]
         stage = 0 if fault else self._stage()
         out = self._observation(render=render, stage=stage, fault=fault)
         success = stage >= MAX_STAGE

@@ -74,8 +74,10 @@ def replay_joint_trajectory(
     obs: str = "state",
     cameras: Sequence[str] = ("top",),
     image_size: tuple[int, int] = (480, 640),
+    gains="stock",
 ) -> TensorDict:
-    """Replay joint targets in the joint-space env from the given object poses; a TED rollout [T]."""
+    """Replay joint targets in the joint-space env (servos ``gains``) from the given object poses; a TED
+    rollout [T]."""
     env = AlohaEnv(
         task_name,
         obs=obs,
@@ -83,6 +85,7 @@ def replay_joint_trajectory(
         image_size=image_size,
         max_steps=len(joint_traj),
         terminate_on_success=False,
+        gains=gains,
     )
     td = env.reset(TensorDict({"object_poses": torch.as_tensor(object_poses)}, []))
     actions = torch.as_tensor(joint_traj, dtype=torch.float32)
@@ -107,8 +110,10 @@ def run_expert(
     image_size: tuple[int, int] = (480, 640),
     episode: int = 0,
     max_steps: int | None = None,
+    gains="stock",
 ) -> tuple[TensorDict, bool]:
-    """Record one demonstration of ``task`` with object poses drawn from ``seed``.
+    """Record one demonstration of ``task`` with object poses drawn from ``seed``, replayed on the servos
+    ``gains`` (:class:`~sril_trl.envs.control.ServoGains`).
 
     Returns:
         (episode, success): the joint-space replay in TED layout with ``action``, ``action_qvel``
@@ -120,7 +125,7 @@ def run_expert(
     if ee_stage < MAX_STAGE:
         logger.debug("%s seed %d: the end-effector rollout itself failed (stage %d)", task, seed, ee_stage)
     return replay_demonstration(
-        task, joint_traj, poses, obs=obs, cameras=cameras, image_size=image_size, episode=episode
+        task, joint_traj, poses, obs=obs, cameras=cameras, image_size=image_size, episode=episode, gains=gains
     )
 
 
@@ -133,10 +138,11 @@ def replay_demonstration(
     cameras: Sequence[str] = ("top",),
     image_size: tuple[int, int] = (480, 640),
     episode: int = 0,
+    gains="stock",
 ) -> tuple[TensorDict, bool]:
     """Replay joint targets and return them as a demonstration: (episode, reached stage 4)."""
     rollout = replay_joint_trajectory(
-        task, joint_traj, object_poses, obs=obs, cameras=cameras, image_size=image_size
+        task, joint_traj, object_poses, obs=obs, cameras=cameras, image_size=image_size, gains=gains
     )
     n = rollout.shape[0]
     success = bool((rollout["next", "stage"] >= MAX_STAGE).any()) and not bool(

@@ -1,4 +1,4 @@
-"""The Table I benchmark: demos -> ACT on raw demos, SRIL on SPAM demos -> four execution variants.
+"""The Table I benchmark: demos -> ACT on raw demos, SRIL on accelerated demos -> four execution variants.
 
 Rows (paper Table I): ``act_chunk`` ACT (no integration: open-loop chunks), ``act_te`` ACT (temporal
 ensemble every step), ``sril_no_sil`` SRIL (w/o SIL: the SRIL checkpoint executed like ``act_te``),
@@ -7,6 +7,14 @@ the paper), ``diffusion_te`` (the same checkpoint, temporal ensemble every step)
 checkpoint with ensemble + cognitive offloading). ``BenchConfig.diffusion`` overrides the training settings of the
 diffusion checkpoint (it needs more steps than ACT). Every stage of the pipeline is cached under the output folder
 (datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes.
+
+Fast execution: ``downsample`` lists the demo accelerations SRIL is trained on (``spam``, ``strideN``,
+``entropy``) and ``gains`` the servos (:class:`~sril_trl.envs.control.ServoGains`). The baselines (ACT,
+Diffusion Policy) are trained once on the raw demos and evaluated under every servo setting, so no speed-up
+is credited to the controller alone; SRIL gets one checkpoint per (acceleration, servos), trained on the
+accelerated demos re-simulated on those servos (``resimulate``, required for non-stock servos). With
+``calibrate`` the ``sril`` row uses the COT/MCOD that :func:`~sril_trl.evaluation.calibrate.calibrate` picks on
+validation seeds. Every row carries ``downsample`` (``"none"`` for the baselines) and ``gains``.
 
 Examples:
     >>> from sril_trl.evaluation.bench import ROWS
@@ -19,6 +27,7 @@ import json
 import logging
 import os
 import platform
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -27,6 +36,7 @@ from typing import Sequence
 import torch
 
 from sril_trl.data.demos import atomic_write_json
+from sril_trl.envs.control import ServoGains, parse_gains
 
 __all__ = ["ROWS", "ROW_NAMES", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
 
@@ -77,6 +87,14 @@ class BenchConfig:
     diffusion: dict = field(default_factory=dict)
     spam: dict = field(default_factory=dict)
     resimulate: bool = False
+    #: demo accelerations of the SRIL checkpoints ("spam", "strideN", "entropy")
+    downsample: Sequence[str] = ("spam",)
+    #: servo settings (preset names or "arm=..,damping=.." strings); the baselines run under each
+    gains: Sequence[str] = ("stock",)
+    #: pick the sril row's COT/MCOD on validation seeds (sril calibrate)
+    calibrate: bool = False
+    calibrate_episodes: int = 20
+    calibrate_cots: Sequence[float] = (1.0, 0.95, 0.9, 0.8, 0.7, 0.6, 0.5)
     offload: dict = field(default_factory=dict)
     task_offload: dict = field(default_factory=dict)
     root: str = "benchmarks/results"
@@ -93,27 +111,42 @@ class BenchConfig:
         return Path(self.cache) / self.name
 
 
-def _dataset(cfg: BenchConfig, task: str) -> tuple[Path, Path]:
-    """Raw and SPAM datasets of ``task`` (recorded / downsampled once, then reused)."""
-    from sril_trl.cli.downsample import downsample_dataset
+def _tag(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.]+", "-", name)
+
+
+def _raw_dataset(cfg: BenchConfig, task: str) -> Path:
+    """The raw demos of ``task`` (stock servos; recorded once, then reused)."""
     from sril_trl.data import record_demos
-    from sril_trl.transforms import SPAMDownsample
 
     raw = cfg.work / "data" / task
-    spam = cfg.work / "data" / (f"{task}_spam_sim" if cfg.resimulate else f"{task}_spam")
     if not (raw / "meta.json").exists():
         record_demos(task, cfg.demos, raw, obs=cfg.obs, cameras=cfg.cameras,
                      image_size=tuple(cfg.image_size), seed=cfg.demo_seed)
-    if not (spam / "meta.json").exists():
-        downsample_dataset(raw, spam, SPAMDownsample(**cfg.spam), plot=cfg.out / f"spam_{task}.png",
-                           resimulate=cfg.resimulate)
-    return raw, spam
+    return raw
 
 
-def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path) -> Path:
+def _accelerated_dataset(cfg: BenchConfig, task: str, raw: Path, method: str, gains: ServoGains,
+                         proxy: Path | None) -> Path:
+    """``raw`` accelerated by ``method`` (re-simulated on ``gains`` when ``cfg.resimulate``), made once."""
+    from sril_trl.data.accelerate import downsample_dataset, make_accelerator
+
+    if method == "spam" and gains.is_stock:  # the paper's rows keep their historical cache names
+        name = f"{task}_spam_sim" if cfg.resimulate else f"{task}_spam"
+    else:
+        name = f"{task}_{method}_{_tag(gains.name)}" + ("_sim" if cfg.resimulate else "")
+    out = cfg.work / "data" / name
+    if not (out / "meta.json").exists():
+        accel = make_accelerator(method, spam=cfg.spam, proxy=proxy)
+        plot = cfg.out / f"spam_{task}.png" if method == "spam" and gains.is_stock else None
+        downsample_dataset(raw, out, accel, plot=plot, resimulate=cfg.resimulate, gains=gains, overwrite=True)
+    return out
+
+
+def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path, tag: str = "") -> Path:
     from sril_trl.train import TrainConfig, train
 
-    run = cfg.work / "runs" / task / f"{preset}_s{seed}"
+    run = cfg.work / "runs" / task / (f"{preset}_{tag}_s{seed}" if tag else f"{preset}_s{seed}")
     done = run / "done.json"
     if not done.exists():
         overrides = dict(cfg.diffusion) if preset == "diffusion" else {}
@@ -134,16 +167,30 @@ DIFFUSION_OVERRIDES = ("steps", "batch_size", "lr", "chunk_size", "d_model", "we
                        "eval_every", "ckpt_every", "policy")
 
 
-def _offload_kwargs(cfg: BenchConfig, task: str, mode: str) -> dict:
+def _offload_kwargs(cfg: BenchConfig, task: str, mode: str, run: Path, gains: ServoGains) -> dict:
     if mode != "sril":
         return {}
-    return {**cfg.offload, **cfg.task_offload.get(task, {})}
+    explicit = {**cfg.offload, **cfg.task_offload.get(task, {})}
+    if cfg.calibrate and not {"cot", "mcod"} & set(explicit):
+        from sril_trl.evaluation.calibrate import load_calibration
+
+        explicit = {**(load_calibration(run, task, gains) or {}), **explicit}
+    return explicit
 
 
-def run_bench(cfg: BenchConfig, command: str = "") -> dict:
-    """Run (or resume) the benchmark; returns the summary written to ``<root>/<name>/summary.json``."""
-    from sril_trl.evaluation import evaluate
+def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> None:
+    from sril_trl.evaluation.calibrate import calibrate, load_calibration
     from sril_trl.modules import load_policy
+
+    if load_calibration(run, task, gains) is None:
+        calibrate(load_policy(run, task=task), task, run=run, cots=cfg.calibrate_cots,
+                  episodes=cfg.calibrate_episodes, gains=gains)
+
+
+def check_config(cfg: BenchConfig) -> list[ServoGains]:
+    """Fail before anything runs on a config that cannot work; returns the parsed servo settings."""
+    from sril_trl.data.accelerate import make_accelerator
+    from sril_trl.modules.policy import make_policy
 
     unknown = set(cfg.variants) - set(ROWS)
     if unknown:
@@ -151,32 +198,74 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
     unknown = set(cfg.diffusion) - set(DIFFUSION_OVERRIDES)
     if unknown:
         raise ValueError(f"BenchConfig.diffusion: unknown training settings {sorted(unknown)}")
+    gains = [g if isinstance(g, ServoGains) else parse_gains(g) if isinstance(g, str) else ServoGains.resolve(g)
+             for g in cfg.gains]
+    if not gains:
+        raise ValueError("BenchConfig.gains: give at least one servo setting (e.g. stock)")
+    if any(not g.is_stock for g in gains) and not cfg.resimulate and any(ROWS[v][0] == "sril" for v in cfg.variants):
+        raise ValueError("SRIL rows on non-stock servos need demos re-simulated on them: pass --resimulate")
+    for method in cfg.downsample:
+        if method != "entropy":
+            make_accelerator(method, spam=cfg.spam)
+    if "entropy" in cfg.downsample and "act" not in {ROWS[v][0] for v in cfg.variants}:
+        raise ValueError("the entropy acceleration's proxy is the bench's ACT checkpoint: include an ACT row")
+    try:  # a typo in --policy fails here, not after the demos are recorded
+        make_policy("sril", obs=cfg.obs, chunk_size=cfg.chunk_size, d_model=cfg.d_model, **cfg.policy)
+    except TypeError as err:
+        raise ValueError(f"BenchConfig.policy: {err}") from None
+    return gains
+
+
+def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
+    from sril_trl.evaluation import evaluate
+    from sril_trl.modules import load_policy
+
+    preset, mode = ROWS[variant]
+    if result_file.exists():
+        return json.loads(result_file.read_text())
+    policy = load_policy(run, task=task)
+    report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, gains=gains,
+                      **_offload_kwargs(cfg, task, mode, run, gains))
+    report["checkpoint"] = str(run)
+    result_file.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(report, result_file)
+    return report
+
+
+def run_bench(cfg: BenchConfig, command: str = "") -> dict:
+    """Run (or resume) the benchmark; returns the summary written to ``<root>/<name>/summary.json``."""
+    all_gains = check_config(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     rows = []
+    baselines = [v for v in cfg.variants if ROWS[v][0] != "sril"]
+    srils = [v for v in cfg.variants if ROWS[v][0] == "sril"]
     for task in cfg.tasks:
-        raw, spam = _dataset(cfg, task)
+        raw = _raw_dataset(cfg, task)
         for seed in cfg.train_seeds:
             runs = {}
-            for variant in cfg.variants:
-                preset, mode = ROWS[variant]
-                if preset not in runs:
-                    # SRIL learns from the SPAM demos, the baselines from the raw ones
-                    runs[preset] = _checkpoint(cfg, task, preset, seed, spam if preset == "sril" else raw)
-                result_file = cfg.out / "evals" / task / f"{variant}_s{seed}.json"
-                if result_file.exists():
-                    report = json.loads(result_file.read_text())
-                else:
-                    policy = load_policy(runs[preset], task=task)
-                    report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed,
-                                      **_offload_kwargs(cfg, task, mode))
-                    report["checkpoint"] = str(runs[preset])
-                    result_file.parent.mkdir(parents=True, exist_ok=True)
-                    atomic_write_json(report, result_file)
-                rows.append({"task": task, "variant": variant, "train_seed": seed,
-                             "offload": report["offload"], **report["summary"]})
-                logger.info("%s %s seed %d: success %.0f%%, steps %s, calls %s", task, variant, seed,
-                            100 * report["summary"]["success_rate"], _num(report["summary"]["steps_mean"], "{:.1f}"),
-                            _num(report["summary"]["policy_calls_mean"], "{:.1f}"))
+            for variant in baselines:
+                preset = ROWS[variant][0]
+                runs.setdefault(preset, _checkpoint(cfg, task, preset, seed, raw))
+                for gains in all_gains:
+                    tag = "" if gains.is_stock else f"_{_tag(gains.name)}"
+                    report = _evaluate_row(cfg, task, variant, seed, runs[preset], gains,
+                                           cfg.out / "evals" / task / f"{variant}{tag}_s{seed}.json")
+                    rows.append(_row(task, variant, seed, "none", gains, report))
+            for method in cfg.downsample if srils else ():
+                proxy = None
+                if method == "entropy":  # DemoSpeedup's proxy: a policy trained on the raw demos
+                    proxy = _checkpoint(cfg, task, "act", cfg.train_seeds[0], raw)
+                for gains in all_gains:
+                    data = _accelerated_dataset(cfg, task, raw, method, gains, proxy)
+                    legacy = method == "spam" and gains.is_stock
+                    tag = "" if legacy else f"{method}_{_tag(gains.name)}"
+                    run = _checkpoint(cfg, task, "sril", seed, data, tag=tag)
+                    if cfg.calibrate and "sril" in srils:
+                        _calibrate(cfg, task, run, gains)
+                    for variant in srils:
+                        name = f"{variant}_s{seed}.json" if legacy else f"{variant}_{tag}_s{seed}.json"
+                        report = _evaluate_row(cfg, task, variant, seed, run, gains, cfg.out / "evals" / task / name)
+                        rows.append(_row(task, variant, seed, method, gains, report))
     summary = {
         "command": command,
         "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
@@ -187,8 +276,33 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
     return summary
 
 
-def _mean_over_seeds(rows: list[dict], task: str, variant: str) -> dict | None:
-    picked = [r for r in rows if r["task"] == task and r["variant"] == variant]
+def _row(task, variant, seed, downsample, gains, report) -> dict:
+    row = {"task": task, "variant": variant, "train_seed": seed, "downsample": downsample, "gains": gains.name,
+           "offload": report["offload"], **report["summary"]}
+    logger.info("%s %s [%s, %s] seed %d: success %.0f%%, steps %s, calls %s", task, variant, downsample,
+                gains.name, seed, 100 * row["success_rate"], _num(row["steps_mean"], "{:.1f}"),
+                _num(row["policy_calls_mean"], "{:.1f}"))
+    return row
+
+
+def row_key(row: dict) -> tuple[str, str, str]:
+    """(variant, downsample, gains) of a summary row (older summaries: SPAM / stock)."""
+    default = "spam" if ROWS.get(row["variant"], ("sril",))[0] == "sril" else "none"
+    return row["variant"], row.get("downsample", default), row.get("gains", "stock")
+
+
+def row_name(key: tuple[str, str, str], keys: Sequence[tuple[str, str, str]] = ()) -> str:
+    """The row's Table I name, with its acceleration and servos when the table has several."""
+    variant, downsample, gains = key
+    name = ROW_NAMES.get(variant, variant)
+    several_gains = len({k[2] for k in keys}) > 1 or gains != "stock"
+    several_methods = len({k[1] for k in keys if k[1] != "none"}) > 1 or downsample not in ("none", "spam")
+    parts = ([downsample] if several_methods and downsample != "none" else []) + ([gains] if several_gains else [])
+    return f"{name} [{', '.join(parts)}]" if parts else name
+
+
+def _mean_over_seeds(rows: list[dict], task: str, key: tuple[str, str, str]) -> dict | None:
+    picked = [r for r in rows if r["task"] == task and row_key(r) == key]
     if not picked:
         return None
     out = {}
@@ -217,37 +331,46 @@ def _num(x, fmt: str = "{:.2f}") -> str:
 
 
 def markdown_table(summary: dict) -> str:
-    """Table I layout (two stage columns + cost time per task) and the speed columns, means over seeds."""
+    """Table I layout (two stage columns + cost time per task) and the speed columns, means over seeds.
+
+    Speed-ups are against ACT (TE) on the stock servos (the reference) and, where the row runs on other
+    servos, against ACT (TE) on the same servos (so that the controller alone is not credited)."""
     rows = summary["rows"]
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    keys = list(dict.fromkeys(row_key(r) for r in rows))
     lines = []
     for task in tasks:
         cols = list(next(r for r in rows if r["task"] == task)["stage_rates"])
-        ref = _mean_over_seeds(rows, task, "act_te")
+        ref = _mean_over_seeds(rows, task, ("act_te", "none", "stock"))
         lines += [
             f"### {task}",
             "",
             f"| Policy | {cols[0]} | {cols[1]} | Cost time (loop) | steps | robot time | policy calls "
-            f"| wall s | speed-up vs ACT (loop / robot time) |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+            f"| wall s | speed-up vs ACT (loop / robot time) | vs ACT on the same servos (robot time) |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
-        for variant in variants:
-            m = _mean_over_seeds(rows, task, variant)
+        for key in keys:
+            m = _mean_over_seeds(rows, task, key)
             if m is None:
                 continue
-            speed = "-"
-            if ref is not None and all(_defined(x) for x in (m["loop_time_s"], ref["loop_time_s"])):
-                speed = f"{ref['loop_time_s'] / m['loop_time_s']:.2f}x / {ref['robot_time_s'] / m['robot_time_s']:.2f}x"
+            same = _mean_over_seeds(rows, task, ("act_te", "none", key[2]))
             lines.append(
-                f"| {ROW_NAMES.get(variant, variant)} | {_pct(m['stage_rates'][cols[0]])} | "
+                f"| {row_name(key, keys)} | {_pct(m['stage_rates'][cols[0]])} | "
                 f"{_pct(m['stage_rates'][cols[1]])} | {_num(m['loop_time_s'])}s | {_num(m['steps_mean'], '{:.0f}')} | "
-                f"{_num(m['robot_time_s'])}s | {_num(m['policy_calls_mean'], '{:.0f}')} | {_num(m['wall_s'])} | {speed} |"
+                f"{_num(m['robot_time_s'])}s | {_num(m['policy_calls_mean'], '{:.0f}')} | {_num(m['wall_s'])} | "
+                f"{_ratio(ref, m, 'loop_time_s')} / {_ratio(ref, m, 'robot_time_s')} | "
+                f"{_ratio(same, m, 'robot_time_s') if key[2] != 'stock' else '-'} |"
             )
-        n = _mean_over_seeds(rows, task, variants[0])
+        n = _mean_over_seeds(rows, task, keys[0]) or {"episodes": 0, "seeds": 0}
         lines += ["", f"({n['episodes']} episodes per row over {n['seeds']} training seed(s); times are "
                       f"means over successful episodes.)", ""]
     return "\n".join(lines)
+
+
+def _ratio(ref: dict | None, m: dict, field: str) -> str:
+    if ref is None or not (_defined(ref[field]) and _defined(m[field])):
+        return "-"
+    return f"{ref[field] / m[field]:.2f}x"
 
 
 def write_reports(summary: dict, out: Path) -> None:
@@ -271,13 +394,13 @@ def _plot(summary: dict, path: Path) -> None:
 
     rows = summary["rows"]
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    width = 0.8 / max(len(variants), 1)
-    for j, variant in enumerate(variants):
-        ms = [_mean_over_seeds(rows, t, variant) or {} for t in tasks]
+    keys = list(dict.fromkeys(row_key(r) for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5 + 0.25 * max(0, len(keys) - 6)))
+    width = 0.8 / max(len(keys), 1)
+    for j, key in enumerate(keys):
+        ms = [_mean_over_seeds(rows, t, key) or {} for t in tasks]
         xs = [i + j * width for i in range(len(tasks))]
-        axes[0].bar(xs, [m.get("success_rate") or 0 for m in ms], width, label=ROW_NAMES.get(variant, variant))
+        axes[0].bar(xs, [m.get("success_rate") or 0 for m in ms], width, label=row_name(key, keys))
         axes[1].bar(xs, [m.get("loop_time_s") or 0 for m in ms], width)
     for ax, title in zip(axes, ("success rate", "loop time to success (s)")):
         ax.set_xticks([i + 0.4 - width / 2 for i in range(len(tasks))], tasks)

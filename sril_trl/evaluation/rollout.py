@@ -22,11 +22,11 @@ from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
 from sril_trl import keys
-from sril_trl.envs import get_task, make_env
+from sril_trl.envs import ServoGains, get_task, make_env
 from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
 from sril_trl.transforms.offload import SRILOffload, episode_totals
 
-__all__ = ["VARIANTS", "TimedPolicy", "make_eval_env", "run_episode", "evaluate"]
+__all__ = ["VARIANTS", "TimedPolicy", "policy_gains", "make_eval_env", "run_episode", "evaluate"]
 
 logger = logging.getLogger(__name__)
 
@@ -56,9 +56,17 @@ class TimedPolicy(TensorDictModuleBase):
 REPORTED_POLICY_CONFIG = ("preset", "obs", "chunk_size", "sampler", "inference_steps")
 
 
+def policy_gains(policy, gains=None) -> ServoGains:
+    """``gains`` if given, else the servos the policy was trained for (``policy.gains``), else stock."""
+    return ServoGains.resolve(gains if gains is not None else getattr(policy, "gains", None))
+
+
 def make_eval_env(policy, task: str, variant: str, *, max_steps: int | None = None,
-                  video_size: tuple[int, int] | None = None, **offload_kwargs) -> TransformedEnv:
-    """The policy's env (its observation config) wrapped in the variant's :class:`SRILOffload`."""
+                  video_size: tuple[int, int] | None = None, gains=None, feedforward: bool = False,
+                  **offload_kwargs) -> TransformedEnv:
+    """The policy's env (its observation config, servos :func:`policy_gains`) wrapped in the variant's
+    :class:`SRILOffload`. ``feedforward``: execute the chunk's velocities too (``control="joint_velocity"``;
+    a policy whose chunks hold positions and velocities, the ``sril`` preset)."""
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; expected one of {sorted(VARIANTS)}")
     config = policy.config
@@ -66,7 +74,13 @@ def make_eval_env(policy, task: str, variant: str, *, max_steps: int | None = No
     if video_size is not None and obs == "state":
         # a state policy ignores the images: render them only for the video
         obs, cameras, size = "pixels", ("top",), video_size
-    env = make_env(task, obs=obs, cameras=cameras, image_size=size, max_steps=max_steps)
+    if feedforward:
+        if getattr(policy, "chunk_dim", 0) < 2 * keys.ACTION_DIM:
+            raise ValueError(f"feedforward needs chunks of positions and velocities ({2 * keys.ACTION_DIM} dims, "
+                             f"the sril preset); this policy's have {getattr(policy, 'chunk_dim', None)}")
+        offload_kwargs = {"action_dim": 2 * keys.ACTION_DIM, **offload_kwargs}
+    env = make_env(task, obs=obs, cameras=cameras, image_size=size, max_steps=max_steps,
+                   gains=policy_gains(policy, gains), control="joint_velocity" if feedforward else "joint")
     return TransformedEnv(env, SRILOffload.from_policy(policy, mode=VARIANTS[variant], **offload_kwargs))
 
 
@@ -126,11 +140,16 @@ def evaluate(
     max_steps: int | None = None,
     video: str | Path | None = None,
     progress: bool = True,
+    gains=None,
+    feedforward: bool = False,
     **offload_kwargs,
 ) -> dict:
     """Evaluate ``policy`` on ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``).
 
-    Returns ``{"task", "variant", "offload", "policy", "episodes": [per-episode dicts], "summary": {...}}``;
+    ``gains``: the servos (:class:`~sril_trl.envs.control.ServoGains`), default the policy's own
+    (``policy.gains``, saved with its checkpoint), else stock. ``feedforward``: see :func:`make_eval_env`.
+
+    Returns ``{"task", "variant", "offload", "policy", "gains", "episodes": [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
     episode as MP4/GIF (rendered from the ``top`` camera; offloaded steps repeat the last frame).
     """
@@ -139,8 +158,10 @@ def evaluate(
     if policy_task is not None and policy_task != task:
         raise ValueError(f"the policy was trained for task {policy_task!r}, not {task!r}")
     video = Path(video) if video else None
+    gains = policy_gains(policy, gains)
     env = make_eval_env(policy, task, variant, max_steps=max_steps,
-                        video_size=(240, 320) if video else None, **offload_kwargs)
+                        video_size=(240, 320) if video else None, gains=gains, feedforward=feedforward,
+                        **offload_kwargs)
     timed = TimedPolicy(policy.eval())
     results = []
     bar = tqdm(range(episodes), desc=f"eval {task} {variant}", disable=not progress)
@@ -157,6 +178,8 @@ def evaluate(
         "variant": variant,
         "offload": offload,
         "policy": {k: policy.config[k] for k in REPORTED_POLICY_CONFIG if k in policy.config},
+        "gains": {"name": gains.name, **gains.to_dict()},
+        "feedforward": feedforward,
         "seeds": [seed, seed + episodes - 1],
         "episodes": [r.to_dict() for r in results],
         "summary": aggregate(results, task_obj.columns),

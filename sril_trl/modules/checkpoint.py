@@ -102,4 +102,6 @@ def load_policy(path: str | Path, *, task: str | None = None, map_location="cpu"
         logger.warning("checkpoint %s records no task; using it for task %r", path, task)
     policy = make_policy(**checkpoint["config"], stats=TensorDict(checkpoint["stats"]))
     policy.load_state_dict(checkpoint["state_dict"])
+    # the servos of its training data (see sril_trl.envs.control); None: stock (older checkpoints)
+    policy.gains = checkpoint.get("gains")
     return policy.to(map_location).eval()

@@ -241,9 +241,10 @@ class ChunkTransformer(nn.Module):
         return z, mu, log_var
 
     def encode(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
-               is_pad: torch.Tensor | None = None):
+               is_pad: torch.Tensor | None = None, latent: torch.Tensor | None = None):
         """The encoder memory ``[N, S, d_model]`` of the inputs (N = the product of the batch dims) and
-        ACT's ``(mu, log_var)`` ``[N, latent_dim]`` (``None`` unless as described in :meth:`forward`)."""
+        ACT's ``(mu, log_var)`` ``[N, latent_dim]`` (``None`` unless as described in :meth:`forward`).
+        ``latent`` ``[N, latent_dim]`` (``act``, not training): the CVAE latent z instead of 0."""
         n_state = len(self.input_names)
         batch = inputs[0].shape[:-1]
         n = math.prod(batch)
@@ -258,6 +259,8 @@ class ChunkTransformer(nn.Module):
         else:
             if self.training and target is not None:
                 z, mu, log_var = self._cvae(x["qpos"], target, is_pad, n)
+            elif latent is not None:
+                z = latent.reshape(n, self.latent_dim).to(x["qpos"])
             else:
                 z = x["qpos"].new_zeros(n, self.latent_dim)
             tokens = [self.latent_out_proj(z), self.qpos_proj(x["qpos"])]
@@ -270,9 +273,9 @@ class ChunkTransformer(nn.Module):
         return self.encoder(src), mu, log_var
 
     def forward(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None):
+                is_pad: torch.Tensor | None = None, latent: torch.Tensor | None = None):
         batch = inputs[0].shape[:-1]
-        memory, mu, log_var = self.encode(*inputs, target=target, is_pad=is_pad)
+        memory, mu, log_var = self.encode(*inputs, target=target, is_pad=is_pad, latent=latent)
         n = memory.shape[0]
         out = self.decoder(self.queries.weight.expand(n, -1, -1), memory)
         chunk = self.norm["chunk"].inverse(self.head(out)).reshape(*batch, self.chunk_size, self.chunk_dim)
@@ -339,6 +342,32 @@ class ChunkPolicy(TensorDictModule):
                 raise self._missing(key, tensordict)
             inputs.append(value)
         return inputs
+
+    @torch.no_grad()
+    def sample_chunks(self, tensordict: TensorDictBase, samples: int,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """``samples`` chunks per row of ``tensordict`` ``[B]``, ``[samples, B, K, C]``: the ``act``
+        preset decodes latents ``z ~ N(0, I)`` of its CVAE prior (at inference ACT uses ``z = 0``).
+        A proxy policy's spread for entropy-guided demo acceleration.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> policy = make_policy("act", chunk_size=4, d_model=16, nheads=2, enc_layers=1).eval()
+            >>> td = TensorDict({"observation": {"qpos": torch.zeros(3, 14), "env_state": torch.zeros(3, 7)}}, [3])
+            >>> policy.sample_chunks(td, 5, torch.Generator().manual_seed(0)).shape
+            torch.Size([5, 3, 4, 14])
+        """
+        if self.preset != "act":
+            raise ValueError(f"sample_chunks needs the 'act' preset (a CVAE latent to sample), not {self.preset!r}")
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
+        b = tensordict.shape[0]
+        inputs = [x.unsqueeze(0).expand(samples, *x.shape).reshape(samples * b, *x.shape[1:])
+                  for x in self.inputs(tensordict)]
+        z = torch.randn(samples * b, self.module.latent_dim, generator=generator)
+        chunk, _, _ = self.module(*inputs, latent=z)
+        return chunk.reshape(samples, b, self.chunk_size, self.chunk_dim)
 
     def forward(self, tensordict: TensorDictBase, *args, tensordict_out=None, **kwargs) -> TensorDictBase:
         inputs = self.inputs(tensordict)

@@ -137,6 +137,9 @@ class SRILOffload(Transform):
             (training-set std); ``None`` = 1.
         chunk_dim (int, optional): ``C``, the chunk's last dim (e.g. 28 = positions + velocities);
             defaults to ``action_dim``.
+        cor_dims (int, optional): the dispersion ``D`` averages over the first ``cor_dims`` executed dims
+            (default ``action_dim``). With ``action_dim = 28`` (positions and velocities executed, for an
+            env with ``control="joint_velocity"``) the paper's COR over the 14 positions is ``cor_dims=14``.
         chunk_key (NestedKey): the policy's chunk key. Default ``("vla_action", "chunk")``.
         action_key (NestedKey): the base env's action key. Default ``"action"``.
         skip_render_key (NestedKey): the env input telling it not to render; set for every sub-step
@@ -162,8 +165,8 @@ class SRILOffload(Transform):
     Examples:
         >>> t = SRILOffload(chunk_size=10, mode="sril", mcod=4)
         >>> t.config  # doctest: +NORMALIZE_WHITESPACE
-        {'mode': 'sril', 'chunk_size': 10, 'action_dim': 14, 'chunk_dim': 14, 'm': -0.01,
-         'cot': 0.9, 'mced': 5, 'mcod': 4}
+        {'mode': 'sril', 'chunk_size': 10, 'action_dim': 14, 'chunk_dim': 14, 'cor_dims': 14,
+         'm': -0.01, 'cot': 0.9, 'mced': 5, 'mcod': 4}
         >>> SRILOffload(chunk_size=10, mode="act_te").m
         -0.01
         >>> SRILOffload(chunk_size=10, cot=0.0)
@@ -184,6 +187,7 @@ class SRILOffload(Transform):
         mcod: int | None = None,
         action_std: Sequence[float] | torch.Tensor | None = None,
         chunk_dim: int | None = None,
+        cor_dims: int | None = None,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
         action_key: NestedKey = ACTION_KEY,
         skip_render_key: NestedKey = SKIP_RENDER,
@@ -198,6 +202,7 @@ class SRILOffload(Transform):
         self.chunk_size = K = _check_int("chunk_size", chunk_size, low=1)
         self.action_dim = A = _check_int("action_dim", action_dim, low=1)
         self.chunk_dim = _check_int("chunk_dim", A if chunk_dim is None else chunk_dim, low=A)
+        self.cor_dims = n_cor = _check_int("cor_dims", A if cor_dims is None else cor_dims, low=1, high=A)
         # ACT's weighting in both ensembling modes by default, so that sril differs from act_te by
         # offloading alone (the paper gives no m)
         self.m = _check_float("m", -0.01 if m is None else m)
@@ -221,19 +226,21 @@ class SRILOffload(Transform):
             )
         self.mcod = _check_int("mcod", 10 if mcod is None else mcod, low=1)
         if action_std is None:
-            sigma = torch.ones(A, dtype=torch.float64)
+            sigma = torch.ones(n_cor, dtype=torch.float64)
         else:
             sigma = torch.as_tensor(action_std, dtype=torch.float64).flatten()
-            if sigma.numel() != A:
+            if sigma.numel() not in (n_cor, A):
                 raise ValueError(
-                    f"SRILOffload: action_std must have action_dim={A} values, got {sigma.numel()}"
+                    f"SRILOffload: action_std must have cor_dims={n_cor} (or action_dim={A}) values, got "
+                    f"{sigma.numel()}"
                 )
+            sigma = sigma[:n_cor]
             if not (torch.isfinite(sigma).all() and (sigma > 0).all()):
                 raise ValueError(
                     f"SRILOffload: action_std must be finite and > 0, got {sigma.tolist()}"
                 )
         # D_t = sum_j std_j / (n sigma_j): one mat-vec with this
-        self.register_buffer("_dispersion_weights", 1.0 / (A * sigma), persistent=False)
+        self.register_buffer("_dispersion_weights", 1.0 / (n_cor * sigma), persistent=False)
         self.chunk_key = chunk_key
         self.action_key = action_key
         self.skip_render_key = skip_render_key
@@ -253,7 +260,8 @@ class SRILOffload(Transform):
         """Build the transform from a trained chunk policy's attributes.
 
         Reads ``policy.chunk_size``, ``policy.action_dim``, ``policy.chunk_dim`` (if present) and
-        ``policy.action_std`` (if present); ``overrides`` win.
+        ``policy.action_std`` (if present); ``overrides`` win. ``action_dim=policy.chunk_dim`` executes the
+        velocities too (``control="joint_velocity"`` envs); COR then stays over the policy's position dims.
 
         Examples:
             >>> from types import SimpleNamespace
@@ -275,6 +283,8 @@ class SRILOffload(Transform):
             value = getattr(policy, name, None)
             if value is not None:
                 kwargs[name] = value
+        if "action_dim" in overrides and hasattr(policy, "action_dim") and "cor_dims" not in overrides:
+            kwargs["cor_dims"] = min(int(policy.action_dim), int(overrides["action_dim"]))
         kwargs.update(overrides)
         return cls(mode=mode, **kwargs)
 
@@ -286,6 +296,7 @@ class SRILOffload(Transform):
             "chunk_size": self.chunk_size,
             "action_dim": self.action_dim,
             "chunk_dim": self.chunk_dim,
+            "cor_dims": self.cor_dims,
             "m": self.m,
             "cot": self.cot,
             "mced": self.mced,
@@ -436,6 +447,8 @@ class SRILOffload(Transform):
             zeros = buf.new_zeros(buf.shape[0])
             return zeros, zeros.unsqueeze(-1)
         count, s1, s2 = buf[:, 1, self._stats].split([1, self.action_dim, self.action_dim], -1)
+        if self.cor_dims != self.action_dim:
+            s1, s2 = s1[:, : self.cor_dims], s2[:, : self.cor_dims]
         # c s2 - s1^2 = c^2 var (population; float64 sums: the cancellation error on the std is
         # ~1e-8 |a|, far below any dispersion that matters); sqrt(.) / c @ -1/(n sigma) = -D
         var_c2 = torch.addcmul(s2 * count, s1, s1, value=-1).clamp_min_(0)

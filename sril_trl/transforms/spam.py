@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -43,10 +42,16 @@ import numpy as np
 import torch
 from scipy.signal import butter, filtfilt
 from tensordict import NestedKey, TensorDict, TensorDictBase
-from torchrl.envs import EnvBase
-from torchrl.envs.transforms import Transform
 
 from sril_trl import keys
+from sril_trl.transforms.downsample import (
+    EpisodeDownsample,
+    _as_td,
+    _Episode,
+    _get,
+    _key_json,
+    kept_indices_from_stride,
+)
 
 __all__ = ["SPAMDownsample", "CONSTANT_ATOL", "kept_indices_from_stride"]
 
@@ -55,38 +60,9 @@ logger = logging.getLogger(__name__)
 #: a signal dimension whose range (max - min) over the profile is at most this is constant (-> 0)
 CONSTANT_ATOL = 1e-6
 _MODES = ("dataset", "episode")
-_DONE_KEYS = ("done", "terminated", "truncated")
 
 
-def kept_indices_from_stride(stride: Sequence[int] | np.ndarray) -> np.ndarray:
-    """Kept indices of eq. 6: ``k_0 = 0``, ``k_{i+1} = k_i + s[k_i]`` while ``< T``, plus ``T - 1``.
-
-    Examples:
-        >>> kept_indices_from_stride([2, 1, 3, 1, 1, 1, 1]).tolist()
-        [0, 2, 5, 6]
-    """
-    stride = np.asarray(stride)
-    T = len(stride)
-    if T == 0:
-        return np.zeros(0, dtype=np.int64)
-    if (stride < 1).any():
-        raise ValueError(f"strides must be >= 1, got min {stride.min()}")
-    kept = [0]
-    while kept[-1] + int(stride[kept[-1]]) < T:
-        kept.append(kept[-1] + int(stride[kept[-1]]))
-    if kept[-1] != T - 1:
-        kept.append(T - 1)
-    return np.asarray(kept, dtype=np.int64)
-
-
-@dataclass
-class _Episode:
-    episode: int  # episode id
-    start: int  # offset of the first step in the flat tensordict
-    length: int
-
-
-class SPAMDownsample(Transform):
+class SPAMDownsample(EpisodeDownsample):
     """Downsample whole demonstrations by their motion intention (SPAM, SRIL eq. 4-8).
 
     A replay-buffer transform: ``rb.extend(flat_episodes)`` stores the downsampled episodes
@@ -110,24 +86,7 @@ class SPAMDownsample(Transform):
         action_key: executed joint targets, used to recompute ``last_action`` and the velocity.
         last_action_key: the observation of the previous command, recomputed on kept steps.
 
-    Downsampled episode layout (TED). With kept indices ``k_0 < ... < k_{n-1} = T - 1`` and
-    ``k_n := T``, kept step ``i`` holds:
-
-    - every root entry (observations, images, state, action, ...) of original step ``k_i``;
-    - ``next`` = the original ``next`` of step ``k_{i+1} - 1``: the transition that arrives at
-      ``k_{i+1}``, so the next observation is the root observation of kept step ``i + 1`` and
-      ``reward``/``stage``/``success`` are those reached there (for the last kept step: the
-      original ``next`` of ``T - 1``);
-    - ``step`` renumbered ``0..n-1`` and ``step_orig`` the original step;
-    - ``last_action`` = the action of kept step ``i - 1`` (kept step 0: unchanged, the start
-      pose), and ``next`` ``last_action`` = the action of kept step ``i``: the policy sends the
-      kept actions back to back;
-    - the velocity target ``(a[k_i] - a[k_{i-1}]) / dt`` with ``dt = 1 / fd`` (kept step 0:
-      unchanged): the recorded convention ``v[t] = (a[t] - last_action[t]) / dt`` applied to the
-      kept actions, since the downsampled trajectory is executed one kept action per control
-      step, not over the elapsed original time;
-    - root done flags False; ``next`` done flags False except on the last kept step, which keeps
-      the original ``next`` flags of ``T - 1``; episode ids are preserved.
+    The downsampled layout is that of every :class:`~sril_trl.transforms.downsample.EpisodeDownsample`.
 
     Short episodes: ``filtfilt`` pads by odd extension of ``3 * (order + 1)`` steps; an episode
     (or dataset profile) of ``T`` steps uses ``padlen = min(3 * (order + 1), T - 1)``, so a short
@@ -151,6 +110,8 @@ class SPAMDownsample(Transform):
         True
     """
 
+    method = "spam"
+
     def __init__(
         self,
         fd: float = 50.0,
@@ -166,10 +127,9 @@ class SPAMDownsample(Transform):
         action_key: NestedKey = keys.ACTION_KEY,
         last_action_key: NestedKey = keys.LAST_ACTION,
     ) -> None:
-        super().__init__(in_keys=[], out_keys=[])
-        fd, fm, cutoff_hz = float(fd), float(fm), float(cutoff_hz)
-        if not (math.isfinite(fd) and fd > 0):
-            raise ValueError(f"fd must be a positive frequency in Hz, got {fd}")
+        super().__init__(fd, episode_key=episode_key, action_key=action_key, velocity_key=velocity_key,
+                         last_action_key=last_action_key)
+        fd, fm, cutoff_hz = self.fd, float(fm), float(cutoff_hz)
         if not (math.isfinite(fm) and 0 < fm < fd):
             raise ValueError(f"fm must satisfy 0 < fm < fd = {fd} Hz, got fm={fm}")
         if not (math.isfinite(cutoff_hz) and 0 < cutoff_hz < fd / 2):
@@ -180,13 +140,9 @@ class SPAMDownsample(Transform):
             raise ValueError(f"order must be an integer >= 1, got {order!r}")
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-        self.fd, self.fm, self.cutoff_hz, self.order, self.mode = fd, fm, cutoff_hz, int(order), mode
+        self.fm, self.cutoff_hz, self.order, self.mode = fm, cutoff_hz, int(order), mode
         self.weights = None if weights is None else self._check_weights(weights)
-        self.velocity_key = velocity_key
         self.torque_key = torque_key
-        self.episode_key = episode_key
-        self.action_key = action_key
-        self.last_action_key = last_action_key
         self._ba = butter(self.order, self.cutoff_hz, fs=self.fd)
         self._fitted: TensorDict | None = None
 
@@ -197,17 +153,13 @@ class SPAMDownsample(Transform):
         return self.fd / self.fm
 
     @property
-    def dt(self) -> float:
-        """Control period ``1 / fd`` of the original and of the downsampled trajectory."""
-        return 1.0 / self.fd
-
-    @property
     def fitted(self) -> bool:
         return self._fitted is not None
 
     def params(self) -> dict[str, Any]:
         """The constructor parameters, JSON-serializable (for dataset metadata)."""
         return {
+            "method": self.method,
             "fd": self.fd,
             "fm": self.fm,
             "cutoff_hz": self.cutoff_hz,
@@ -345,148 +297,10 @@ class SPAMDownsample(Transform):
         stride = self.profile(episode_td)["stride"].numpy()
         return torch.as_tensor(kept_indices_from_stride(stride))
 
-    # ------------------------------------------------------------------ episodes
-    def _split(self, data: TensorDictBase) -> list[_Episode]:
-        if data.batch_dims != 1:
-            raise ValueError(
-                f"SPAMDownsample expects a flat tensordict of steps (batch_size [B]), got "
-                f"batch_size {list(data.batch_size)}"
-            )
-        if data.shape[0] == 0:
-            return []
-        ids = _get(data, self.episode_key, "episode_key").reshape(data.shape[0])
-        run_ids, counts = torch.unique_consecutive(ids.cpu(), return_counts=True)
-        if run_ids.unique().numel() != run_ids.numel():
-            raise ValueError(
-                f"episodes must be contiguous in the flat data: ids under {self.episode_key!r} "
-                f"come back after other episodes ({run_ids.tolist()[:20]}...)"
-            )
-        starts = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)[:-1]])
-        return [
-            _Episode(int(e), int(s), int(n))
-            for e, s, n in zip(run_ids.tolist(), starts.tolist(), counts.tolist())
-        ]
-
-    def _single_episode(self, td: TensorDictBase) -> _Episode:
-        if td.batch_dims != 1 or td.shape[0] == 0:
-            raise ValueError(f"expected one episode with batch_size [T>0], got {list(td.batch_size)}")
-        if _has(td, self.episode_key):
-            episodes = self._split(td)
-            if len(episodes) != 1:
-                raise ValueError(
-                    f"expected a single episode, got episodes {[e.episode for e in episodes]}; "
-                    "use downsample() / summary() for flat multi-episode data"
-                )
-            return episodes[0]
-        return _Episode(-1, 0, td.shape[0])
-
-    def _plan(self, data: TensorDictBase) -> list[tuple[_Episode, np.ndarray]]:
-        episodes = self._split(data)
-        if not episodes:
-            return []
+    def kept_indices(self, data: TensorDictBase, episodes) -> list[np.ndarray]:
+        """Eq. 6 on each episode's stride profile (the dataset profile, or the episode's own)."""
         x, dims = self._signals(data)
-        return [
-            (ep, kept_indices_from_stride(self._episode_profile(x, dims, ep)["stride"].numpy()))
-            for ep in episodes
-        ]
-
-    def summary(self, data: TensorDictBase) -> dict[str, Any]:
-        """Kept/original steps per episode and overall (JSON-serializable).
-
-        Examples:
-            >>> from sril_trl.data.synthetic import synthetic_dataset
-            >>> s = SPAMDownsample(mode="episode").summary(synthetic_dataset([30, 40]))
-            >>> s["original"], [e["episode"] for e in s["episodes"]], 0 < s["kept_ratio"] <= 1
-            (70, [0, 1], True)
-        """
-        plan = self._plan(_as_td(data))
-        episodes = [
-            {"episode": ep.episode, "original": ep.length, "kept": len(kept),
-             "ratio": len(kept) / ep.length}
-            for ep, kept in plan
-        ]
-        original = sum(e["original"] for e in episodes)
-        kept = sum(e["kept"] for e in episodes)
-        return {
-            "episodes": episodes,
-            "original": original,
-            "kept": kept,
-            "kept_ratio": kept / original if original else float("nan"),
-        }
-
-    # ------------------------------------------------------------------ downsampling
-    def downsample(self, data: TensorDictBase) -> TensorDictBase:
-        """Downsample a flat tensordict of whole episodes (see the class doc for the layout)."""
-        data = _as_td(data)
-        plan = self._plan(data)
-        if not plan:
-            return data
-        _get(data, self.action_key, "action_key")  # fail before gathering the kept rows
-        kept = torch.as_tensor(np.concatenate([ep.start + k for ep, k in plan]))
-        # next of kept step i comes from the original step k_{i+1} - 1 (k_n := T)
-        nxt = torch.as_tensor(
-            np.concatenate([ep.start + np.append(k[1:], ep.length) - 1 for ep, k in plan])
-        )
-        sizes = torch.as_tensor([len(k) for _, k in plan])
-        local = torch.cat([torch.arange(n) for n in sizes.tolist()])
-        first = local == 0
-        last = torch.zeros_like(first)
-        last[sizes.cumsum(0) - 1] = True
-
-        device = data.device
-        kept_d, nxt_d = kept.to(data.device or "cpu"), nxt.to(data.device or "cpu")
-        out = data.exclude("next")[kept_d]
-        if "next" in data.keys():
-            out.set("next", data.get("next")[nxt_d])
-        out = out.unlock_()
-
-        step = data.get("step", None)
-        step_orig = step[kept_d] if step is not None else torch.as_tensor(
-            np.concatenate([k for _, k in plan]), device=device
-        )
-        out.set("step_orig", step_orig)
-        out.set("step", local.to(step_orig.device, step_orig.dtype).reshape(step_orig.shape))
-
-        action = _get(out, self.action_key, "action_key")
-        prev = torch.where(first, 0, torch.arange(len(local)) - 1).to(action.device)
-        notfirst = ~first.to(action.device)
-        prev_action = action[prev]
-        if _has(out, self.last_action_key):
-            last_action = out.get(self.last_action_key).clone()
-            last_action[notfirst] = prev_action[notfirst]
-            out.set(self.last_action_key, last_action)
-        next_last_action = ("next", *_key_tuple(self.last_action_key))
-        if _has(out, next_last_action):
-            out.set(next_last_action, action.clone())
-        velocity = out.get(self.velocity_key).clone()
-        velocity[notfirst] = ((action - prev_action) / self.dt)[notfirst].to(velocity.dtype)
-        out.set(self.velocity_key, velocity)
-
-        for name in _DONE_KEYS:
-            if name in out.keys():
-                out.set(name, torch.zeros_like(out.get(name)))
-            if ("next", name) in out.keys(True):
-                flag = out.get(("next", name)).clone()
-                flag[~last.to(flag.device)] = False
-                out.set(("next", name), flag)
-        return out
-
-    # ------------------------------------------------------------------ TorchRL Transform API
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        # the sample path: data in the buffer is already downsampled
-        return tensordict
-
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if _in_env(self):
-            raise RuntimeError(
-                "SPAMDownsample is a replay-buffer transform (it rewrites whole episodes on "
-                "rb.extend); it cannot be used inside a TransformedEnv"
-            )
-        if tensordict.batch_dims == 0:
-            raise ValueError(
-                "SPAMDownsample needs whole episodes: use rb.extend(flat_episodes), not rb.add(step)"
-            )
-        return self.downsample(tensordict)
+        return [kept_indices_from_stride(self._episode_profile(x, dims, ep)["stride"].numpy()) for ep in episodes]
 
     # ------------------------------------------------------------------ figure
     def plot(
@@ -543,45 +357,3 @@ class SPAMDownsample(Transform):
         fig.savefig(path, dpi=120)
         plt.close(fig)
         return path
-
-
-# ---------------------------------------------------------------------- helpers
-def _key_tuple(key: NestedKey) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)
-
-
-def _key_json(key: NestedKey):
-    return key if isinstance(key, str) else list(key)
-
-
-def _has(td: TensorDictBase, key: NestedKey) -> bool:
-    return td.get(key, None) is not None
-
-
-def _get(td: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
-    value = td.get(key, None)
-    if value is None:
-        raise KeyError(
-            f"SPAMDownsample: {name}={key!r} not found in the data "
-            f"(top-level keys: {sorted(td.keys())})"
-        )
-    return value
-
-
-def _in_env(transform: Transform) -> bool:
-    # Transform.container raises when the chain ends at a replay buffer, so walk it here
-    ref = transform.__dict__.get("_container")
-    while ref is not None:
-        container = ref() if callable(ref) and not isinstance(ref, torch.nn.Module) else ref
-        if isinstance(container, EnvBase):
-            return True
-        ref = container.__dict__.get("_container") if isinstance(container, Transform) else None
-    return False
-
-
-def _as_td(data) -> TensorDictBase:
-    if isinstance(data, TensorDictBase):
-        return data
-    if hasattr(data, "storage") and hasattr(data, "extend"):  # a replay buffer
-        return data[:]
-    raise TypeError(f"expected a TensorDict (or replay buffer) of steps, got {type(data).__name__}")

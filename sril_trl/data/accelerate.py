@@ -1,0 +1,129 @@
+"""Accelerated demo datasets: one of the acceleration transforms applied to a dataset on disk.
+
+Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
+``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"entropy"`` (entropy-guided, in the manner of
+DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos). :func:`downsample_dataset` writes the
+result as a new dataset, optionally re-simulated on chosen servos (the observations a faster execution
+really produces, replays that fail dropped), with the method, its parameters, the kept fraction and the
+servos in ``meta.json``.
+
+Examples:
+    >>> from sril_trl.data.accelerate import make_accelerator
+    >>> make_accelerator("stride3")
+    StrideDownsample(stride=3, fd=50.0)
+    >>> make_accelerator("spam", spam={"fm": 5.0}).fm
+    5.0
+    >>> make_accelerator("fast")
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'strideN' (N >= 1) or 'entropy'
+"""
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import torch
+
+from sril_trl.transforms.downsample import EpisodeDownsample, StrideDownsample
+from sril_trl.transforms.entropy import EntropyDownsample
+from sril_trl.transforms.spam import SPAMDownsample
+
+__all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "ACCELERATION_METHODS"]
+
+logger = logging.getLogger(__name__)
+
+ACCELERATION_METHODS = ("spam", "strideN", "entropy")
+
+
+def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
+    """A sampler for :class:`EntropyDownsample`: ``samples`` first actions per step from an ACT checkpoint
+    (a run dir or a loaded ``act`` policy) decoding CVAE prior latents."""
+    if isinstance(proxy, (str, Path)):
+        from sril_trl.modules import load_policy
+
+        proxy = load_policy(proxy)
+    if getattr(proxy, "preset", None) != "act":
+        raise ValueError(f"the entropy proxy must be an 'act' checkpoint, got preset {getattr(proxy, 'preset', None)!r}")
+    generator = torch.Generator().manual_seed(seed)
+
+    def sample(steps):
+        return proxy.sample_chunks(steps, samples, generator)[..., 0, : proxy.action_dim]
+
+    return sample
+
+
+def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entropy: dict | None = None,
+                     samples: int = 16, seed: int = 0) -> EpisodeDownsample:
+    """The (unfitted) transform of ``method``; ``proxy``: the ACT run (or policy) of ``"entropy"``."""
+    if method == "spam":
+        return SPAMDownsample(**(spam or {}))
+    match = re.fullmatch(r"stride(\d+)", method)
+    if match and int(match.group(1)) >= 1:
+        return StrideDownsample(int(match.group(1)))
+    if method == "entropy":
+        if proxy is None:
+            raise ValueError("entropy-guided acceleration needs a proxy ACT checkpoint (proxy=RUN, --proxy RUN)")
+        return EntropyDownsample(act_proxy_sampler(proxy, samples=samples, seed=seed), **(entropy or {}))
+    raise ValueError(f"unknown demo acceleration {method!r}; expected 'spam', 'strideN' (N >= 1) or 'entropy'")
+
+
+def downsample_dataset(
+    data_dir: Path, out: Path, method: EpisodeDownsample, *, plot: Path | None = None, overwrite: bool = False,
+    resimulate: bool = False, gains=None,
+) -> dict:
+    """Fit ``method`` on the dataset ``data_dir``, write the downsampled dataset ``out``; the summary.
+
+    ``resimulate``: replace each downsampled episode by the simulator's replay of its kept targets on the
+    servos ``gains`` (default: the dataset's own), dropping those that no longer succeed
+    (:func:`sril_trl.data.resimulate.resimulate_demos`). The output's ``meta.json`` keeps the source's and
+    adds ``"downsample"`` (method, parameters, kept counts; ``"spam"`` too for SPAM, as before) and
+    ``"gains"`` (the servos its observations come from).
+    """
+    from sril_trl.data import load_demos, load_meta, save_demos
+    from sril_trl.envs import ServoGains
+
+    if Path(out).resolve() == Path(data_dir).resolve():
+        raise ValueError("the output dataset must differ from the source (--out equals --data)")
+    data = load_demos(data_dir)[:]
+    data = data.exclude("index")  # storage indices of a source buffer, meaningless in the output
+    meta = dict(load_meta(data_dir))
+    method.fit(data)
+    summary = method.summary(data)
+    for ep in summary["episodes"]:
+        logger.info("episode %d: kept %d / %d steps (%.1f%%)",
+                    ep["episode"], ep["kept"], ep["original"], 100 * ep["ratio"])
+    logger.info("overall: kept %d / %d steps (%.1f%%) over %d episodes", summary["kept"],
+                summary["original"], 100 * summary["kept_ratio"], len(summary["episodes"]))
+    record = {"params": method.params(), **summary}
+    meta["downsample"] = record
+    if isinstance(method, SPAMDownsample):
+        meta["spam"] = record
+    meta["source"] = str(data_dir)
+    source_gains = ServoGains.resolve(meta.get("gains"))
+    gains = source_gains if gains is None else ServoGains.resolve(gains)
+    if not resimulate and gains != source_gains:
+        raise ValueError(
+            f"the observations of {data_dir} come from {source_gains.name!r} servos; downsampling them for "
+            f"{gains.name!r} servos needs resimulate=True (--resimulate)"
+        )
+    downsampled = method.downsample(data)
+    if resimulate:
+        from sril_trl.data.resimulate import resimulate_demos
+
+        downsampled, report = resimulate_demos(
+            downsampled, meta["task"], obs=meta.get("obs", "state"), cameras=meta.get("cameras") or ("top",),
+            image_size=tuple(meta.get("image_size", (480, 640))), progress=True, gains=gains,
+        )
+        record["resimulated"] = report
+        logger.info("resimulated: %d / %d downsampled episodes still succeed", report["kept"], report["episodes"])
+    meta["gains"] = gains.to_dict()
+    save_demos(downsampled, out, meta, overwrite=overwrite)
+    logger.info("wrote %s", out)
+    if plot is not None and summary["episodes"] and isinstance(method, SPAMDownsample):
+        first = summary["episodes"][0]["episode"]
+        episode = data[(data.get(method.episode_key).reshape(-1) == first)]
+        method.plot(episode, plot, title=f"SPAM: episode {first} of {data_dir}")
+        logger.info("saved %s", plot)
+    return summary

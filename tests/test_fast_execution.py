@@ -1,0 +1,295 @@
+"""Fast execution: servo gains, velocity feed-forward, demo acceleration methods, calibration, bench rows."""
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from sril_trl.data import load_meta, record_demos
+from sril_trl.data.accelerate import downsample_dataset, make_accelerator
+from sril_trl.data.synthetic import synthetic_dataset, synthetic_episode
+from sril_trl.envs import ServoGains, make_env, parse_gains
+from sril_trl.envs.scene import compile_physics
+from sril_trl.evaluation import evaluate
+from sril_trl.evaluation.bench import BenchConfig, markdown_table, row_name, run_bench
+from sril_trl.evaluation.calibrate import calibrate, choose, load_calibration
+from sril_trl.modules import load_policy, make_policy
+from sril_trl.train import TrainConfig, train
+from sril_trl.transforms import EntropyDownsample, SPAMDownsample, SRILOffload, StrideDownsample
+from sril_trl.transforms.entropy import smooth_labels
+
+ARM = [0, 1, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13]  # actuator ids of the arm joints (fingers: 6, 7, 14, 15)
+FINGERS = [6, 7, 14, 15]
+
+
+# ---------------------------------------------------------------------- servo gains
+def test_high_gains_scale_kp_bias_damping_and_force_consistently():
+    stock = make_env("transfer_cube", gains="stock").physics.model
+    high = make_env("transfer_cube", gains="high").physics.model
+    kp0, kp = stock.actuator_gainprm[:, 0], high.actuator_gainprm[:, 0]
+    np.testing.assert_allclose(kp[ARM], 3 * kp0[ARM])
+    np.testing.assert_allclose(kp[FINGERS], 3 * kp0[FINGERS])
+    np.testing.assert_allclose(high.actuator_biasprm[:, 1], -kp)  # still a PD around the target
+    np.testing.assert_allclose(high.actuator_biasprm[:, 2], -0.01 * kp)  # kv = damping x kp
+    np.testing.assert_allclose(high.actuator_forcerange, 3 * stock.actuator_forcerange)
+    assert list(kp0[ARM[:6]]) == [800, 1600, 800, 10, 50, 20] and (stock.actuator_biasprm[:, 2] == 0).all()
+    custom = make_env("transfer_cube", gains={"arm": 2, "gripper": 1.5}).physics.model
+    np.testing.assert_allclose(custom.actuator_gainprm[ARM, 0], 2 * kp0[ARM])
+    np.testing.assert_allclose(custom.actuator_gainprm[FINGERS, 0], 1.5 * kp0[FINGERS])
+    np.testing.assert_allclose(custom.actuator_forcerange, stock.actuator_forcerange)
+
+
+def test_stock_gains_are_bit_identical_to_the_scene():
+    env = make_env("bimanual_insertion", gains="stock", seed=3)
+    scene = compile_physics(env.task.build_spec("joint")).model
+    for name in ("actuator_gainprm", "actuator_biasprm", "actuator_forcerange", "actuator_ctrlrange"):
+        assert np.array_equal(getattr(env.physics.model, name), getattr(scene, name)), name
+    default = make_env("bimanual_insertion", seed=3)
+    a, b = env.rollout(15, break_when_any_done=False), default.rollout(15, break_when_any_done=False)
+    assert env.gains.is_stock
+    # same seeded random actions (rollout samples from the spec with torch's RNG): same states
+    torch.manual_seed(0)
+    a = env.rollout(15, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = default.rollout(15, break_when_any_done=False)
+    assert torch.equal(a["next", "observation", "qpos"], b["next", "observation", "qpos"])
+
+
+@pytest.mark.parametrize("gains, message", [
+    ({"kp": 3}, r"unknown gains keys \['kp'\]; expected some of \['arm', 'gripper', 'damping', 'force'\]"),
+    ({"arm": -1}, r"gains 'arm' must be a finite number > 0, got -1"),
+    ({"damping": -0.1}, r"gains 'damping' must be a finite number >= 0, got -0.1"),
+    ({"force": float("nan")}, r"gains 'force' must be a finite number > 0, got nan"),
+    ("stiff", r"unknown gains preset 'stiff'; known presets: \['high', 'stock'\]"),
+])
+def test_bad_gains_are_refused_clearly(gains, message):
+    with pytest.raises(ValueError, match=message):
+        make_env("transfer_cube", gains=gains)
+
+
+def test_gains_cli_syntax():
+    assert parse_gains("high") == ServoGains(3, 3, 0.01, 3)
+    assert parse_gains("arm=2, damping=0.005") == ServoGains(arm=2, damping=0.005)
+    with pytest.raises(ValueError, match=r"gains 'arm': 'x' is not a number"):
+        parse_gains("arm=x")
+    assert ServoGains(arm=2).name == "arm=2,gripper=1,damping=0,force=1" and ServoGains(3, 3, 0.01, 3).name == "high"
+
+
+@pytest.mark.parametrize("control", ["joint", "joint_velocity"])
+def test_specs_with_gains(control):
+    env = make_env("transfer_cube", gains="high", control=control, max_steps=5)
+    check_env_specs(env, seed=0)
+    assert env.action_spec.shape == ((28,) if control == "joint_velocity" else (14,))
+
+
+def test_velocity_feedforward_needs_damping():
+    with pytest.raises(ValueError, match=r"needs gains with damping > 0"):
+        make_env("transfer_cube", control="joint_velocity")
+
+
+def _waist_lag(control: str, damping: float, rate: float, steps: int = 50) -> float:
+    """Mean lag of the left waist behind a ramp q*(t) = q0 + rate t over the last 10 of ``steps`` steps."""
+    env = make_env("transfer_cube", control=control, gains={"damping": damping}, max_steps=steps + 1)
+    td = env.reset()
+    start = td["observation", "qpos"].clone()
+    lags = []
+    for t in range(steps):
+        target = start.clone()
+        target[0] += rate * 0.02 * (t + 1)
+        velocity = torch.zeros(14)
+        velocity[0] = rate
+        td["action"] = target if control == "joint" else torch.cat([target, velocity])
+        td = env.step(td)["next"]
+        lags.append(float(target[0] - td["observation", "qpos"][0]))
+    return float(np.mean(lags[-10:]))
+
+
+def test_velocity_feedforward_removes_the_damping_lag_on_a_ramp():
+    # steady state on a ramp of rate r: position only kp e = kv r + friction; with feed-forward
+    # kp e + kv (r - qd) = friction, qd = r: the lag shrinks by kv r / kp = damping x r exactly
+    damping, rate = 0.02, 0.5
+    position_only = _waist_lag("joint", damping, rate)
+    feedforward = _waist_lag("joint_velocity", damping, rate)
+    assert feedforward < position_only
+    assert position_only - feedforward == pytest.approx(damping * rate, abs=2e-4)
+
+
+def test_offload_executes_velocities_with_cor_over_positions():
+    policy = make_policy("sril", chunk_size=6, d_model=16, nheads=2, enc_layers=1, dec_layers=1).eval()
+    both = SRILOffload.from_policy(policy, mode="sril", action_dim=28)
+    assert (both.action_dim, both.cor_dims, both.chunk_dim) == (28, 14, 28)
+    # the dispersion over positions equals the position-only transform's on the same chunks
+    pos = SRILOffload(6, 14, mode="sril", chunk_dim=28, action_std=[0.5] * 14)
+    full = SRILOffload(6, 28, mode="sril", chunk_dim=28, cor_dims=14, action_std=[0.5] * 14)
+    chunks = torch.randn(3, 6, 28, dtype=torch.float64)
+    for t in (pos, full):
+        buf = t._ensure_buffer(1, torch.device("cpu"), torch.float64)
+        for c in chunks:
+            buf = t._shift(t._add_chunk(buf, c[None, :, : t.action_dim]), 1)
+        t._state.buf = buf
+    assert torch.allclose(pos._cor_next(pos._state.buf)[0], full._cor_next(full._state.buf)[0])
+    env = TransformedEnv(make_env("transfer_cube", control="joint_velocity", gains="high", max_steps=6), both)
+    check_env_specs(env, seed=0)
+
+
+# ---------------------------------------------------------------------- acceleration methods
+def test_stride_downsample_kept_indices_and_layout():
+    data = synthetic_dataset([10, 4])
+    out = StrideDownsample(3).downsample(data)
+    assert out["step_orig"].tolist() == [0, 3, 6, 9, 0, 3] and out["episode"].tolist() == [0, 0, 0, 0, 1, 1]
+    first = data[data["episode"] == 0]
+    kept = out[out["episode"] == 0]
+    # velocity targets recomputed for back-to-back execution of the kept targets at 50 Hz
+    expected = (first["action"][[3, 6, 9]] - first["action"][[0, 3, 6]]) / 0.02
+    assert torch.allclose(kept["action_qvel"][1:], expected)
+    assert torch.equal(kept["observation", "last_action"][1:], first["action"][[0, 3, 6]])
+    assert StrideDownsample(1).indices(first).tolist() == list(range(10))
+    with pytest.raises(ValueError, match=r"stride must be an integer >= 1, got 0"):
+        StrideDownsample(0)
+
+
+def test_spam_is_an_episode_downsample_with_the_same_indices():
+    data = synthetic_dataset([50, 70])
+    spam = SPAMDownsample().fit(data)
+    ep = data[data["episode"] == 1]
+    stride = spam.profile(ep)["stride"].numpy()
+    expected, k = [0], 0
+    while k + stride[k] < len(stride):
+        k += int(stride[k])
+        expected.append(k)
+    if expected[-1] != len(stride) - 1:
+        expected.append(len(stride) - 1)
+    assert spam.indices(ep).tolist() == expected
+    assert spam.params()["method"] == "spam"
+
+
+def _spread_sampler(spread: torch.Tensor, samples: int = 32):
+    gen = torch.Generator().manual_seed(1)
+
+    def sampler(steps):
+        noise = torch.randn(samples, steps.shape[0], 14, generator=gen)
+        return steps["action"] + noise * spread[steps["step"]].unsqueeze(-1)
+
+    return sampler
+
+
+def test_entropy_labels_follow_a_known_spread():
+    T = 60
+    data = synthetic_dataset([T])
+    spread = torch.full((T,), 1.0)
+    spread[10:30] = 0.01  # a precise stretch
+    accel = EntropyDownsample(_spread_sampler(spread), window=1, min_segment=1, quantile=1 / 3).fit(data)
+    labels = accel.labels(data)
+    assert labels[10:30].all() and not labels[:10].any() and not labels[30:].any()
+    h = accel.entropy(data)
+    # mean log(std / sigma): the two spreads differ by log(100) per dim, up to sampling noise
+    assert float(h[30:].mean() - h[10:30].mean()) == pytest.approx(np.log(100), rel=0.05)
+    kept = accel.indices(data).tolist()
+    assert kept == [0, 4, 8, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30, 34, 38, 42, 46, 50, 54, 58, 59]
+    assert accel.params()["threshold"] == pytest.approx(float(np.quantile(h.numpy(), 1 / 3)))
+
+
+def test_entropy_smoothing_and_errors():
+    assert smooth_labels(np.array([0, 1, 0, 0, 0, 1, 1, 1], bool), 2).astype(int).tolist() == [0, 0, 0, 0, 0, 1, 1, 1]
+    with pytest.raises(ValueError, match=r"quantile must be in \(0, 1\), got 1.5"):
+        EntropyDownsample(lambda td: td, quantile=1.5)
+    data = synthetic_episode(12)
+    with pytest.raises(ValueError, match=r"the sampler must return \[S, B, A\] samples for B = 12 steps"):
+        EntropyDownsample(lambda td: td["action"]).fit(data)
+    with pytest.raises(RuntimeError, match=r"not fitted"):
+        EntropyDownsample(lambda td: td["action"][None]).indices(data)
+
+
+def test_act_proxy_samples_spread_with_the_latent():
+    policy = make_policy("act", chunk_size=4, d_model=16, nheads=2, enc_layers=1, dec_layers=1).eval()
+    td = TensorDict({"observation": {"qpos": torch.randn(2, 14), "env_state": torch.randn(2, 7)}}, [2])
+    gen = torch.Generator().manual_seed(0)
+    samples = policy.sample_chunks(td, 6, gen)
+    assert samples.shape == (6, 2, 4, 14) and samples.std(0).mean() > 0
+    # z = 0 is what the policy itself executes
+    with torch.no_grad():
+        zero = policy.module(*policy.inputs(td), latent=torch.zeros(2, policy.module.latent_dim))[0]
+        assert torch.allclose(zero, policy(td.clone())["vla_action", "chunk"])
+    with pytest.raises(ValueError, match=r"sample_chunks needs the 'act' preset"):
+        make_policy("sril", chunk_size=4, d_model=16, nheads=2, enc_layers=1).sample_chunks(td, 2)
+
+
+def test_make_accelerator_names():
+    assert isinstance(make_accelerator("stride2"), StrideDownsample)
+    with pytest.raises(ValueError, match=r"entropy-guided acceleration needs a proxy ACT checkpoint"):
+        make_accelerator("entropy")
+
+
+# ---------------------------------------------------------------------- gains travel with the data
+def test_gains_travel_from_the_dataset_to_the_checkpoint_and_the_report(tmp_path):
+    raw = tmp_path / "raw"
+    meta = record_demos("transfer_cube", 2, raw, seed=0, progress=False, gains="high")
+    assert meta["gains"] == ServoGains.resolve("high").to_dict() and load_meta(raw)["gains"] == meta["gains"]
+    fast = tmp_path / "fast"
+    with pytest.raises(ValueError, match=r"come from 'high' servos; downsampling them for 'stock' servos needs"):
+        downsample_dataset(raw, fast, StrideDownsample(2), gains="stock")
+    summary = downsample_dataset(raw, fast, StrideDownsample(2), resimulate=True)
+    out_meta = load_meta(fast)
+    assert out_meta["gains"]["arm"] == 3.0 and out_meta["downsample"]["params"] == {"method": "stride", "fd": 50.0,
+                                                                                     "stride": 2}
+    assert summary["kept"] == 2 * 201 and "spam" not in out_meta  # steps 0, 2, ..., 398 and the last, 399
+    run = tmp_path / "run"
+    train(TrainConfig(data=str(fast), preset="sril", out=str(run), steps=2, batch_size=4, chunk_size=5,
+                      d_model=16, policy={"nheads": 2, "enc_layers": 1}, val_episodes=0, progress=False))
+    policy = load_policy(run, task="transfer_cube")
+    assert policy.gains == ServoGains.resolve("high").to_dict()
+    report = evaluate(policy, "transfer_cube", "act_te", episodes=1, max_steps=5, progress=False)
+    assert report["gains"]["name"] == "high"
+    report = evaluate(policy, "transfer_cube", "act_te", episodes=1, max_steps=5, progress=False, gains="stock")
+    assert report["gains"]["name"] == "stock" and report["feedforward"] is False
+
+
+# ---------------------------------------------------------------------- calibration
+def test_choose_takes_the_fewest_calls_within_tolerance():
+    sweep = [{"cot": c, "mcod": 10, "success_rate": s, "policy_calls_mean": n}
+             for c, s, n in [(1.0, 0.9, 100.0), (0.9, 0.9, 60.0), (0.7, 0.88, 40.0), (0.5, 0.85, 20.0)]]
+    assert choose(sweep, {"success_rate": 0.9})["cot"] == 0.7
+    assert choose(sweep, {"success_rate": 0.9}, tolerance=0.0)["cot"] == 0.9
+    assert choose(sweep, {"success_rate": 0.95}, tolerance=0.0) is None
+
+
+def test_calibrate_writes_a_choice_that_eval_reads_back(tmp_path):
+    policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1).eval()
+    result = calibrate(policy, "transfer_cube", run=tmp_path, cots=[0.5], episodes=1)
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    assert [s["cot"] for s in saved["sweep"]] == [1.0, 0.5] and saved["seeds"] == [200_000, 200_000]
+    assert result["cot"] in (1.0, 0.5)
+    assert load_calibration(tmp_path, "transfer_cube") == {"cot": result["cot"], "mcod": 10}
+    assert load_calibration(tmp_path, "transfer_cube", gains="high") is None
+    assert load_calibration(tmp_path, "bimanual_insertion") is None
+
+
+# ---------------------------------------------------------------------- bench rows
+def test_bench_rows_by_acceleration_and_servos(tmp_path):
+    cfg = BenchConfig(name="fast", tasks=["transfer_cube"], train_seeds=[0], demos=3, episodes=1, steps=2,
+                      batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+                      variants=["act_te", "sril"], downsample=["stride2"], gains=["stock", "high"], resimulate=True,
+                      calibrate=True, calibrate_episodes=1, calibrate_cots=[0.5],
+                      root=str(tmp_path / "results"), cache=str(tmp_path / "cache"))
+    summary = run_bench(cfg)
+    keys = [(r["variant"], r["downsample"], r["gains"]) for r in summary["rows"]]
+    assert keys == [("act_te", "none", "stock"), ("act_te", "none", "high"), ("sril", "stride2", "stock"),
+                    ("sril", "stride2", "high")]
+    high_run = tmp_path / "cache" / "fast" / "runs" / "transfer_cube" / "sril_stride2_high_s0"
+    calibration = json.loads((high_run / "calibration.json").read_text())
+    assert calibration["gains"]["arm"] == 3.0 and summary["rows"][-1]["offload"]["cot"] == calibration["cot"]
+    evals = tmp_path / "results" / "fast" / "evals" / "transfer_cube"
+    assert json.loads((evals / "act_te_high_s0.json").read_text())["gains"]["name"] == "high"
+    table = markdown_table(summary)
+    assert "| SRIL [stride2, high] |" in table and "| ACT [stock] |" in table
+    assert row_name(("sril", "stride3", "high"), [("sril", "spam", "stock")]) == "SRIL [stride3, high]"
+    with pytest.raises(ValueError, match=r"need demos re-simulated on them: pass --resimulate"):
+        run_bench(BenchConfig(**{**cfg.__dict__, "resimulate": False}))
+    with pytest.raises(ValueError, match=r"BenchConfig.policy: .*'nhead'"):
+        run_bench(BenchConfig(**{**cfg.__dict__, "policy": {"nhead": 2}}))
