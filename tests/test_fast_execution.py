@@ -289,6 +289,11 @@ def test_bench_rows_by_acceleration_and_servos(tmp_path):
     table = markdown_table(summary)
     assert "| SRIL [stride2, high] |" in table and "| ACT [stock] |" in table
     assert row_name(("sril", "stride3", "high"), [("sril", "spam", "stock")]) == "SRIL [stride3, high]"
+    only_high = run_bench(BenchConfig(**{**cfg.__dict__, "sril_gains": ["high"], "calibrate": False}))
+    assert [(r["variant"], r["gains"]) for r in only_high["rows"]] == [
+        ("act_te", "stock"), ("act_te", "high"), ("sril", "high")]
+    with pytest.raises(ValueError, match=r"sril_gains must be some of BenchConfig.gains"):
+        run_bench(BenchConfig(**{**cfg.__dict__, "gains": ["stock"], "sril_gains": ["high"]}))
     with pytest.raises(ValueError, match=r"need demos re-simulated on them: pass --resimulate"):
         run_bench(BenchConfig(**{**cfg.__dict__, "resimulate": False}))
     with pytest.raises(ValueError, match=r"BenchConfig.policy: .*'nhead'"):

@@ -41,6 +41,8 @@ def register(sub) -> None:
                    help="demo accelerations of the SRIL checkpoints: spam, strideN, entropy (default: spam)")
     p.add_argument("--gains", type=_strs, default=["stock"],
                    help="servo settings, each run by every row: stock, high or arm=A;damping=D... (default: stock)")
+    p.add_argument("--sril-gains", type=_strs, default=None,
+                   help="servo settings of the SRIL checkpoints (default: all of --gains)")
     p.add_argument("--calibrate", action="store_true",
                    help="the sril row uses COT/MCOD picked on validation seeds (sril calibrate) per checkpoint")
     p.add_argument("--calibrate-episodes", type=int, default=20, help="validation episodes per calibration setting")
@@ -60,7 +62,9 @@ def config_from_args(args):
         demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, chunk_size=args.chunk_size, d_model=args.d_model,
         policy=args.policy, diffusion=args.diffusion, spam=args.spam, resimulate=args.resimulate,
-        downsample=args.downsample, gains=[g.replace(";", ",") for g in args.gains], calibrate=args.calibrate,
+        downsample=args.downsample, gains=[g.replace(";", ",") for g in args.gains],
+        sril_gains=None if args.sril_gains is None else [g.replace(";", ",") for g in args.sril_gains],
+        calibrate=args.calibrate,
         calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
         root=args.root, cache=args.cache,
     )

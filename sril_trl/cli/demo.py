@@ -1,10 +1,11 @@
 """``sril demo``: the README's main command, a small Table I on transfer cube in minutes on a CPU.
 
-Records a few scripted transfer-cube demos, trains small state-obs ACT (raw demos) and SRIL (SPAM
-demos, re-simulated: ``sril downsample --resimulate``; ``--paper-spam`` trains on the SPAM-downsampled
-recordings as the paper does) policies, evaluates the four rows and prints the side-by-side table. It
-is ``sril bench`` with small settings; everything is cached under ``--out``, so a second run only
-prints.
+Records a few scripted transfer-cube demos, trains a small state-obs ACT on the raw demos and evaluates it
+on the stock and on the stiff (``high``) servos, trains SRIL on the best fast-execution configuration of
+the README's benchmark (every 3rd target, re-simulated on the ``high`` servos) and prints the side-by-side
+table. ``--paper-spam`` runs the paper's recipe instead (SRIL on the SPAM-downsampled recordings, stock
+servos). It is ``sril bench`` with small settings; everything is cached under ``--out``, so a second run
+only prints.
 """
 from __future__ import annotations
 
@@ -21,8 +22,11 @@ def register(sub) -> None:
     p.add_argument("--task", default="transfer_cube")
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
+    p.add_argument("--downsample", default="stride3", help="SRIL's demo acceleration (default: %(default)s)")
+    p.add_argument("--sril-gains", default="high", help="SRIL's servos (default: %(default)s)")
     p.add_argument("--paper-spam", action="store_true",
-                   help="train SRIL on the SPAM-downsampled recordings (no re-simulation)")
+                   help="the paper's recipe: SRIL on the SPAM-downsampled recordings (stock servos, no "
+                   "re-simulation)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per row")
     p.set_defaults(func=run)
 
@@ -30,9 +34,13 @@ def register(sub) -> None:
 def run(args) -> int:
     from sril_trl.evaluation.bench import BenchConfig, markdown_table, run_bench
 
+    if args.paper_spam:
+        fast = dict(downsample=["spam"], gains=["stock"], resimulate=False)
+    else:
+        gains = ["stock"] + ([args.sril_gains] if args.sril_gains != "stock" else [])
+        fast = dict(downsample=[args.downsample], gains=gains, sril_gains=[args.sril_gains], resimulate=True)
     cfg = BenchConfig(
-        name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps,
-        resimulate=not args.paper_spam,
+        name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps, **fast,
         batch_size=16, lr=3e-4, chunk_size=50, d_model=128, policy=dict(DEMO_POLICY),
         root=args.out, cache=args.out,
     )

@@ -91,6 +91,8 @@ class BenchConfig:
     downsample: Sequence[str] = ("spam",)
     #: servo settings (preset names or "arm=..,damping=.." strings); the baselines run under each
     gains: Sequence[str] = ("stock",)
+    #: the servo settings of the SRIL checkpoints (default: all of ``gains``)
+    sril_gains: Sequence[str] | None = None
     #: pick the sril row's COT/MCOD on validation seeds (sril calibrate)
     calibrate: bool = False
     calibrate_episodes: int = 20
@@ -187,8 +189,14 @@ def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> Non
                   episodes=cfg.calibrate_episodes, gains=gains)
 
 
-def check_config(cfg: BenchConfig) -> list[ServoGains]:
-    """Fail before anything runs on a config that cannot work; returns the parsed servo settings."""
+def _parse_gains(values) -> list[ServoGains]:
+    return [g if isinstance(g, ServoGains) else parse_gains(g) if isinstance(g, str) else ServoGains.resolve(g)
+            for g in values]
+
+
+def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
+    """Fail before anything runs on a config that cannot work; returns the parsed servo settings (all
+    rows', SRIL rows')."""
     from sril_trl.data.accelerate import make_accelerator
     from sril_trl.modules.policy import make_policy
 
@@ -198,11 +206,13 @@ def check_config(cfg: BenchConfig) -> list[ServoGains]:
     unknown = set(cfg.diffusion) - set(DIFFUSION_OVERRIDES)
     if unknown:
         raise ValueError(f"BenchConfig.diffusion: unknown training settings {sorted(unknown)}")
-    gains = [g if isinstance(g, ServoGains) else parse_gains(g) if isinstance(g, str) else ServoGains.resolve(g)
-             for g in cfg.gains]
-    if not gains:
+    gains = _parse_gains(cfg.gains)
+    sril_gains = gains if cfg.sril_gains is None else _parse_gains(cfg.sril_gains)
+    if not gains or not sril_gains:
         raise ValueError("BenchConfig.gains: give at least one servo setting (e.g. stock)")
-    if any(not g.is_stock for g in gains) and not cfg.resimulate and any(ROWS[v][0] == "sril" for v in cfg.variants):
+    if any(g not in gains for g in sril_gains):
+        raise ValueError("BenchConfig.sril_gains must be some of BenchConfig.gains (the baselines run on each)")
+    if any(not g.is_stock for g in sril_gains) and not cfg.resimulate and any(ROWS[v][0] == "sril" for v in cfg.variants):
         raise ValueError("SRIL rows on non-stock servos need demos re-simulated on them: pass --resimulate")
     for method in cfg.downsample:
         if method != "entropy":
@@ -213,7 +223,7 @@ def check_config(cfg: BenchConfig) -> list[ServoGains]:
         make_policy("sril", obs=cfg.obs, chunk_size=cfg.chunk_size, d_model=cfg.d_model, **cfg.policy)
     except TypeError as err:
         raise ValueError(f"BenchConfig.policy: {err}") from None
-    return gains
+    return gains, sril_gains
 
 
 def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
@@ -234,7 +244,7 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
 
 def run_bench(cfg: BenchConfig, command: str = "") -> dict:
     """Run (or resume) the benchmark; returns the summary written to ``<root>/<name>/summary.json``."""
-    all_gains = check_config(cfg)
+    all_gains, sril_gains = check_config(cfg)
     cfg.out.mkdir(parents=True, exist_ok=True)
     rows = []
     baselines = [v for v in cfg.variants if ROWS[v][0] != "sril"]
@@ -255,7 +265,7 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
                 proxy = None
                 if method == "entropy":  # DemoSpeedup's proxy: a policy trained on the raw demos
                     proxy = _checkpoint(cfg, task, "act", cfg.train_seeds[0], raw)
-                for gains in all_gains:
+                for gains in sril_gains:
                     data = _accelerated_dataset(cfg, task, raw, method, gains, proxy)
                     legacy = method == "spam" and gains.is_stock
                     tag = "" if legacy else f"{method}_{_tag(gains.name)}"
