@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from sril_trl.evaluation.bench import row_key, row_name
+
 DT = 0.02
 
 
@@ -28,21 +30,21 @@ def main(argv=None) -> None:
     rows = json.load(open(args.summary))["rows"]
     latencies = [float(x) / 1000 for x in args.latency_ms.split(",")]
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
-    print("| task | variant | steps | calls | " + " | ".join(f"loop @ {1000 * l:.0f} ms/call" for l in latencies) + " |")
+    keys = list(dict.fromkeys(row_key(r) for r in rows))
+    print("| task | row | steps | calls | " + " | ".join(f"loop @ {1000 * l:.0f} ms/call" for l in latencies) + " |")
     print("|---|---|---:|---:|" + "---:|" * len(latencies))
     for task in tasks:
         table = {}
-        for variant in variants:
-            picked = [r for r in rows if r["task"] == task and r["variant"] == variant and r["steps_mean"] is not None]
+        for key in keys:
+            picked = [r for r in rows if r["task"] == task and row_key(r) == key and r["steps_mean"] is not None]
             if picked:
                 steps = sum(r["steps_mean"] for r in picked) / len(picked)
                 calls = sum(r["policy_calls_mean"] for r in picked) / len(picked)
-                table[variant] = (steps, calls, [project(steps, calls, l) for l in latencies])
-        ref = table.get("act_te")
-        for variant, (steps, calls, loops) in table.items():
+                table[key] = (steps, calls, [project(steps, calls, l) for l in latencies])
+        ref = table.get(("act_te", "none", "stock"))  # the reference: ACT (TE) on the stock servos
+        for key, (steps, calls, loops) in table.items():
             cells = [f"{x:.2f} s" + (f" ({r / x:.2f}x)" if ref else "") for x, r in zip(loops, ref[2] if ref else loops)]
-            print(f"| {task} | {variant} | {steps:.0f} | {calls:.0f} | " + " | ".join(cells) + " |")
+            print(f"| {task} | {row_name(key, keys)} | {steps:.0f} | {calls:.0f} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
