@@ -1,4 +1,4 @@
-"""Demonstration datasets: on-disk replay buffers, recording, and the ACT/ALOHA HDF5 layout."""
+"""Demonstration datasets: on-disk replay buffers, recording, the ACT/ALOHA HDF5 layout and LeRobotDataset folders."""
 from sril_trl.data.demos import (  # noqa: F401
     episode_lengths,
     load_demos,
@@ -18,6 +18,9 @@ __all__ = [
     "record_demos",
     "export_act_hdf5",
     "import_act_hdf5",
+    "export_lerobot",
+    "import_lerobot",
+    "read_lerobot",
 ]
 
 
@@ -31,4 +34,8 @@ def __getattr__(name):
         from sril_trl.data import act_hdf5
 
         return getattr(act_hdf5, name)
+    if name in ("export_lerobot", "import_lerobot", "read_lerobot"):
+        from sril_trl.data import lerobot
+
+        return getattr(lerobot, name)
     raise AttributeError(name)
