@@ -16,7 +16,10 @@ import logging
 import sys
 
 # Subcommand modules, in the order `sril --help` lists them.
-SUBCOMMANDS = ("record", "downsample", "train", "eval", "calibrate", "bench", "sweep_cot", "demo")
+SUBCOMMANDS = (
+    "record", "downsample", "train", "eval", "calibrate", "bench", "sweep_cot", "demo",
+    "import_lerobot", "export_lerobot",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

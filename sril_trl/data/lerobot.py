@@ -707,6 +707,8 @@ def _plan(path, *, task, resample):
         h, w = (shape[1], shape[2]) if names and names[0].startswith("channel") else (shape[0], shape[1])
         shapes[column] = (h, w)
     cameras = [c[len(IMAGE_PREFIX):] for c in video_columns]
+    missing |= set(source_meta.get("missing", []))  # what an earlier import filled stays recorded
+    derived |= set(source_meta.get("derived", [])) - missing
     derived_list = sorted(derived | missing)
     meta = dict(source_meta)
     meta.update(
