@@ -309,7 +309,8 @@ def _decode_into(path: Path, requests: list[tuple[float, int]], out: torch.Tenso
                              "and videos disagree)")
         if best[1] not in cache:
             cache.clear()
-            cache[best[1]] = torch.from_numpy(np.ascontiguousarray(best[1].to_ndarray(format="rgb24").transpose(2, 0, 1)))
+            rgb = best[1].to_ndarray(format="rgb24").transpose(2, 0, 1)
+            cache[best[1]] = torch.from_numpy(np.ascontiguousarray(rgb))
         out[row] = cache[best[1]]
 
     cache: dict = {}
@@ -549,7 +550,7 @@ def _video_file(root: Path, info: dict, row: dict | None, column: str, episode: 
     return path, float(row.get(f"videos/{column}/from_timestamp") or 0.0)
 
 
-def _resample_times(timestamps: np.ndarray, fps: float) -> np.ndarray:
+def _resample_times(timestamps: np.ndarray) -> np.ndarray:
     duration = float(timestamps[-1] - timestamps[0])
     steps = int(math.floor(duration * LEROBOT_FPS + 1e-6)) + 1
     return timestamps[0] + np.arange(steps) * keys.DT
@@ -631,7 +632,7 @@ def _plan(path, *, task, resample):
         lengths_src.append(len(sel))
         t_src = cols["timestamp"][sel].reshape(-1).astype(np.float64)
         values = {c: cols[c][sel] for c in ("observation.state", "action", *extra)}
-        times = _resample_times(t_src, fps) if resampling else t_src
+        times = _resample_times(t_src) if resampling else t_src
         if resampling:
             values = {c: _interp(times, t_src, v, v.dtype.kind == "f") for c, v in values.items()}
         n = len(times)
