@@ -1,0 +1,208 @@
+"""Export a dataset of this library as a LeRobotDataset v3.0 folder (see :mod:`sril_trl.data.lerobot`)."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+
+from sril_trl import keys
+from sril_trl.data.demos import atomic_write_json, episode_lengths
+from sril_trl.data.lerobot.layout import (
+    LEROBOT_FPS,
+    CODEBASE_VERSION,
+    CHUNKS_SIZE,
+    DATA_PATH,
+    VIDEO_PATH,
+    SIDECAR,
+    JOINT_NAMES,
+    TASK_TEXT,
+    _IMAGE,
+    _column_of,
+    _leaves,
+    _is_image,
+    _tmp_sibling,
+    _replace_dir,
+    _check_out,
+    _write_parquet,
+    _VideoWriter,
+)
+
+logger = logging.getLogger(__name__)
+
+
+# -------------------------------------------------------------------------------------------- export
+def export_lerobot(
+    data: TensorDictBase | str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    task: str | None = None,
+    meta: dict | None = None,
+    extras: bool = True,
+    codec: str = "h264",
+    crf: int = 18,
+    robot_type: str = "aloha",
+    overwrite: bool = False,
+) -> dict:
+    """Write ``data`` (a flat step tensordict, or a dataset folder) as the LeRobotDataset v3.0 folder ``out``.
+
+    Returns ``meta/info.json``. ``task``: the sril task (default: the dataset's ``meta.json``); its
+    instruction text goes to ``meta/tasks.parquet``. ``extras=False`` writes the plain LeRobot ALOHA
+    features only (``observation.state``, ``action``, the cameras): no ``meta/sril_trl.json``, no extra
+    columns; importing that back derives what is missing, like for any LeRobot dataset. Videos are encoded
+    with ``codec`` (``"h264"``, or ``"libsvtav1"`` as LeRobot does) at quality ``crf``, keyframe every 2
+    frames; all episodes go to ``chunk-000/file-000`` (parquet and one mp4 per camera).
+    """
+    out = Path(out)
+    if not isinstance(data, TensorDictBase):
+        from sril_trl.data.demos import load_episodes, load_meta
+
+        source = Path(data)
+        meta = {**load_meta(source), **(meta or {})}
+        data = load_episodes(source)
+    meta = dict(meta or {})
+    task = task or meta.get("task")
+    if data.ndim != 1 or not data.shape[0]:
+        raise ValueError(f"expected flat, non-empty steps (1 batch dim), got batch_size {list(data.batch_size)}")
+    for key in (keys.QPOS, "action", keys.EPISODE):
+        if key not in data.keys(include_nested=True):
+            raise KeyError(f"the dataset lacks {key!r} (needed for observation.state / action / episode_index)")
+    _check_out(out, overwrite)
+    tmp = _tmp_sibling(out, "writing")
+    tmp.mkdir()
+    try:
+        info = _export(data, tmp, task=task, meta=meta, extras=extras, codec=codec, crf=crf, robot_type=robot_type)
+        _replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    logger.info("wrote %s: %d episodes, %d frames", out, info["total_episodes"], info["total_frames"])
+    return info
+
+
+def _feature(values: np.ndarray, column: str) -> dict:
+    shape = list(values.shape[1:]) or [1]
+    names = None
+    if column in ("observation.state", "action", "observation.velocity", "observation.last_action", "action_qvel") \
+            and shape == [len(JOINT_NAMES)]:
+        names = {"motors": JOINT_NAMES}
+    return {"dtype": str(values.dtype), "shape": shape, "names": names}
+
+
+def _stats(values: np.ndarray) -> dict:
+    x = values.reshape(len(values), -1).astype(np.float64)
+    return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
+            "std": x.std(0).tolist(), "count": [len(values)]}
+
+
+def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> dict:
+    lengths = episode_lengths(data)
+    n = int(data.shape[0])
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    episode_index = np.repeat(np.arange(len(lengths)), lengths).astype(np.int64)
+    frame_index = np.concatenate([np.arange(k) for k in lengths]).astype(np.int64)
+    fps = LEROBOT_FPS
+    columns: dict[str, np.ndarray] = {}
+    for key in (keys.QPOS, "action"):
+        columns[_column_of(key)] = data.get(key).numpy().astype(np.float32, copy=False)
+    all_leaves = _leaves(data)
+    images = [k for k in all_leaves if k[:2] == (keys.OBSERVATION_KEY, _IMAGE)]
+    sidecar: dict[str, Any] = {"format": "sril_trl.lerobot/1", "meta": meta, "columns": {}, "final": {}}
+    if extras:
+        nxt_obs = ("next", keys.OBSERVATION_KEY)
+        for key in all_leaves:
+            if key in ((keys.QPOS[0], keys.QPOS[1]), ("action",)) or _is_image(key):
+                continue
+            value = data.get(key)
+            if key[:2] == nxt_obs:  # the following step's observation: only each episode's last one is new
+                root_key = key[1:]
+                if root_key in all_leaves:
+                    obs = data.get(root_key)
+                    ends = torch.as_tensor(starts + np.asarray(lengths) - 1)
+                    shifted = torch.ones(n, dtype=torch.bool)
+                    shifted[ends] = False
+                    if torch.equal(value[:-1][shifted[:-1]], obs[1:][shifted[:-1]]):
+                        sidecar["final"][".".join(root_key)] = value[ends].tolist()
+                        continue
+            if key == (keys.EPISODE,) and np.array_equal(value.numpy(), episode_index):
+                continue
+            if key == ("step",) and np.array_equal(value.numpy(), frame_index):
+                continue
+            column = _column_of(key) if key not in ((keys.EPISODE,), ("step",)) else key[0]
+            columns[column] = value.numpy()
+            sidecar["columns"][column] = {"key": list(key), "shape": list(value.shape[1:]), "dtype": str(value.dtype)}
+    columns.update(
+        timestamp=(frame_index / fps).astype(np.float32),
+        frame_index=frame_index,
+        episode_index=episode_index,
+        index=np.arange(n, dtype=np.int64),
+        task_index=np.zeros(n, dtype=np.int64),
+    )
+    _write_parquet(columns, root / DATA_PATH.format(chunk_index=0, file_index=0))
+    features = {name: _feature(values, name) for name, values in columns.items()}
+    stats = {name: _stats(values) for name, values in columns.items() if values.dtype != np.bool_}
+
+    episodes: dict[str, Any] = {
+        "episode_index": np.arange(len(lengths), dtype=np.int64),
+        "tasks": [[TASK_TEXT.get(task, task or "")] for _ in lengths],
+        "length": np.asarray(lengths, dtype=np.int64),
+        "data/chunk_index": np.zeros(len(lengths), dtype=np.int64),
+        "data/file_index": np.zeros(len(lengths), dtype=np.int64),
+        "dataset_from_index": starts,
+        "dataset_to_index": starts + np.asarray(lengths, dtype=np.int64),
+    }
+    for key in images:
+        column = _column_of(key)
+        value = data.get(key)
+        _, c, h, w = value.shape
+        if c != 3 or value.dtype != torch.uint8:
+            raise ValueError(f"{key}: expected uint8 [T, 3, H, W] images, got {value.dtype} {list(value.shape)}")
+        writer = _VideoWriter(root / VIDEO_PATH.format(video_key=column, chunk_index=0, file_index=0),
+                              fps, h, w, codec, crf)
+        try:
+            for start, length in zip(starts.tolist(), lengths):
+                writer.write(value[start:start + length])
+        finally:
+            stats[column] = writer.close()
+        features[column] = {
+            "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+            "info": {"video.height": h, "video.width": w, "video.codec": "h264" if codec == "h264" else "av1",
+                     "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
+                     "video.channels": 3, "has_audio": False},
+        }
+        episodes[f"videos/{column}/chunk_index"] = np.zeros(len(lengths), dtype=np.int64)
+        episodes[f"videos/{column}/file_index"] = np.zeros(len(lengths), dtype=np.int64)
+        episodes[f"videos/{column}/from_timestamp"] = (starts / fps).astype(np.float64)
+        episodes[f"videos/{column}/to_timestamp"] = ((starts + np.asarray(lengths)) / fps).astype(np.float64)
+    episodes["meta/episodes/chunk_index"] = np.zeros(len(lengths), dtype=np.int64)
+    episodes["meta/episodes/file_index"] = np.zeros(len(lengths), dtype=np.int64)
+    _write_parquet(episodes, root / "meta/episodes/chunk-000/file-000.parquet")
+    _write_parquet({"task": [TASK_TEXT.get(task, task or "")], "task_index": np.zeros(1, dtype=np.int64)},
+                   root / "meta/tasks.parquet", pandas_index="task")
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": len(lengths),
+        "total_frames": n,
+        "total_tasks": 1,
+        "chunks_size": CHUNKS_SIZE,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 500,
+        "fps": fps,
+        "splits": {"train": f"0:{len(lengths)}"},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH if images else None,
+        "features": features,
+    }
+    atomic_write_json(info, root / "meta/info.json")
+    atomic_write_json(stats, root / "meta/stats.json")
+    if extras:
+        sidecar["meta"] = {**meta, "task": task}
+        atomic_write_json(sidecar, root / SIDECAR)
+    return info
