@@ -6,7 +6,9 @@ from sril_trl.data.demos import (  # noqa: F401
     load_meta,
     save_demos,
     split_episodes,
+    verify_dataset,
 )
+from sril_trl.data.lock import output_lock  # noqa: F401
 
 __all__ = [
     "episode_lengths",
@@ -15,6 +17,8 @@ __all__ = [
     "load_meta",
     "save_demos",
     "split_episodes",
+    "verify_dataset",
+    "output_lock",
     "record_demos",
     "export_act_hdf5",
     "import_act_hdf5",

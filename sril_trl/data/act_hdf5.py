@@ -65,11 +65,22 @@ def _leaves(td: TensorDictBase) -> list[tuple[str, ...]]:
     return [k if isinstance(k, tuple) else (k,) for k in td.keys(include_nested=True, leaves_only=True)]
 
 
-def export_act_hdf5(data: TensorDictBase, folder: str | os.PathLike) -> list[Path]:
-    """Write every episode of the flat step tensordict ``data`` as ``folder/episode_<i>.hdf5``."""
+def export_act_hdf5(data: TensorDictBase, folder: str | os.PathLike, *, overwrite: bool = False) -> list[Path]:
+    """Write every episode of the flat step tensordict ``data`` as ``folder/episode_<i>.hdf5``.
+
+    A folder that already holds ``episode_*.hdf5`` files is refused (``FileExistsError``: old and new
+    episodes would mix) unless ``overwrite=True``, which deletes them first.
+    """
     import h5py
 
     folder = Path(folder)
+    old = sorted(folder.glob("episode_*.hdf5")) if folder.is_dir() else []
+    if old and not overwrite:
+        raise FileExistsError(
+            f"{folder} already holds {len(old)} episode_*.hdf5 file(s); pass overwrite=True to replace them"
+        )
+    for path in old:
+        path.unlink()
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for i, ep in enumerate(split_episodes(data)):

@@ -3,7 +3,10 @@
 Each attempt ``j`` draws its object poses from seed ``seed + j``; a replay that fails is discarded (ACT's
 rule), so ``episodes`` successful demos take ``attempts >= episodes`` tries. Finished episodes are kept in
 ``<out>.partial/`` as they come; an interrupted run resumes from there, and the dataset itself appears at
-``<out>`` only when complete.
+``<out>`` only when complete. A recording holds the lock ``<out>.lock`` (:func:`~sril_trl.data.lock.output_lock`):
+a second writer of the same ``out`` is refused. Resuming with fewer ``episodes`` than the partial folder
+holds keeps the first ``episodes`` ones: the metadata (seeds, attempts, failed seeds, success rate) then
+describes the attempts up to the last kept episode only.
 
 Examples:
     >>> import tempfile, os
@@ -28,6 +31,7 @@ from tqdm.auto import tqdm
 
 from sril_trl import keys
 from sril_trl.data.demos import atomic_write_json, save_demos
+from sril_trl.data.lock import output_lock
 
 __all__ = ["record_demos"]
 
@@ -73,13 +77,23 @@ def record_demos(
     ``episodes / attempts`` and the seeds kept. Pixel datasets store images for the root observation
     only (the ``next`` images of step t are the root images of step t + 1).
     """
-    from sril_trl.envs import ServoGains, get_task, run_expert
+    from sril_trl.envs import ServoGains, get_task
 
     gains = ServoGains.resolve(gains)
     get_task(task)  # unknown task: fail before anything is written
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
+    with output_lock(out):
+        return _record(task, episodes, out, obs=obs, cameras=cameras, image_size=image_size, seed=seed,
+                       max_steps=max_steps, max_attempts=max_attempts, overwrite=overwrite, progress=progress,
+                       gains=gains)
+
+
+def _record(task, episodes, out: Path, *, obs, cameras, image_size, seed, max_steps, max_attempts, overwrite,
+            progress, gains) -> dict:
+    from sril_trl.envs import run_expert
+
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
     config = _config(task, obs, cameras, image_size, seed, max_steps, gains)
@@ -133,12 +147,18 @@ def record_demos(
     data = torch.cat(
         [TensorDict.load_memmap(partial / f"ep_{i:05d}").clone() for i in range(episodes)], 0
     )
+    kept = state["kept_seeds"][:episodes]
+    if len(state["kept_seeds"]) > episodes:
+        logger.info("%s holds %d episodes, %d requested: keeping the first %d (seeds %s)",
+                    partial, len(state["kept_seeds"]), episodes, episodes, kept)
+    # the attempts up to the last kept episode (attempt j used seed + j)
+    attempts = kept[-1] - seed + 1
     meta = dict(config)
     meta.update(
-        expert_success_rate=len(state["kept_seeds"]) / state["attempts"],
-        attempts=state["attempts"],
-        seeds=state["kept_seeds"],
-        failed_seeds=state["failed_seeds"],
+        expert_success_rate=len(kept) / attempts,
+        attempts=attempts,
+        seeds=kept,
+        failed_seeds=[s for s in state["failed_seeds"] if s < kept[-1]],
     )
     meta = save_demos(data, out, meta, overwrite=overwrite)
     shutil.rmtree(partial, ignore_errors=True)
