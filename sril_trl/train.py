@@ -44,6 +44,8 @@ from tqdm.auto import tqdm
 
 from sril_trl import keys
 from sril_trl.data.demos import atomic_write_json
+from sril_trl.data.lock import output_lock
+from sril_trl.errors import NonFiniteError
 from sril_trl.envs.control import ServoGains
 from sril_trl.modules import (
     CHECKPOINT_NAME,
@@ -61,7 +63,7 @@ from sril_trl.modules import (
 )
 from sril_trl.modules.normalization import STATE_KEYS, TARGET_KEYS
 
-__all__ = ["TrainConfig", "ChunkDataset", "train", "rollout_open_loop", "episode_segments"]
+__all__ = ["TrainConfig", "ChunkDataset", "train", "rollout_open_loop", "episode_segments", "check_finite"]
 
 logger = logging.getLogger(__name__)
 
@@ -87,6 +89,9 @@ class TrainConfig:
             mapping, :class:`~sril_trl.envs.control.ServoGains`; default: the dataset's ``"gains"``, i.e. the
             servos its demonstrations were recorded or re-simulated with, else ``"stock"``).
         device: torch device; progress: show a tqdm bar; resume: continue ``out/checkpoint.pt``.
+        threads: torch intra-op threads while training (``torch.set_num_threads``; default: the current
+            count, ``sril`` sets 1). The count is saved in the checkpoint and reused on ``resume``, since a
+            bit-exact resume needs the same one (a different explicit value is used with a warning).
     """
 
     data: Any = None
@@ -114,6 +119,7 @@ class TrainConfig:
     device: str = "cpu"
     progress: bool = True
     resume: bool = False
+    threads: int | None = None
 
     def policy_kwargs(self) -> dict:
         kwargs = dict(PAPER_CONFIG) if self.paper else {}
@@ -260,6 +266,40 @@ def _check_dataset(data: TensorDictBase, policy_kwargs: dict, preset: str) -> No
             raise ValueError(f"cameras {missing} not in the dataset (it has {sorted(images.keys())})")
 
 
+def check_finite(data: TensorDictBase) -> None:
+    """Raise :class:`~sril_trl.errors.NonFiniteError` naming the first floating entry of flat steps ``data``
+    holding NaN/inf, with its step and episode.
+
+    Examples:
+        >>> from sril_trl.data.synthetic import synthetic_dataset
+        >>> data = synthetic_dataset([3, 4])
+        >>> data["action"][5, 2] = float("nan")
+        >>> check_finite(data)
+        Traceback (most recent call last):
+        ...
+        sril_trl.errors.NonFiniteError: the dataset has NaN/inf in 'action': 1 step(s), the first at flat step 5 (episode 1, its step 2); fix or re-record the data
+    """
+    n = data.shape[0]
+    episode = data.get(keys.EPISODE, None)
+    for key in data.keys(include_nested=True, leaves_only=True):
+        value = data.get(key)
+        if not isinstance(value, torch.Tensor) or not value.is_floating_point():
+            continue
+        bad = ~torch.isfinite(value.reshape(n, -1)).all(-1)
+        if bool(bad.any()):
+            first = int(bad.nonzero()[0])
+            where = f"flat step {first}"
+            if episode is not None:
+                ep = episode.reshape(-1)
+                start = int((ep[:first] != ep[first]).nonzero().max()) + 1 if bool((ep[:first] != ep[first]).any()) else 0
+                where += f" (episode {int(ep[first])}, its step {first - start})"
+            name = "/".join(key) if isinstance(key, tuple) else key
+            raise NonFiniteError(
+                f"the dataset has NaN/inf in {name!r}: {int(bad.sum())} step(s), the first at {where}; "
+                "fix or re-record the data"
+            )
+
+
 def _split_episodes(data: TensorDictBase, val_episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     episode = data.get(keys.EPISODE).reshape(-1)
     ids = episode.unique()
@@ -325,6 +365,15 @@ def _check_resume(cfg: TrainConfig, policy_kwargs: dict, saved_config: dict) -> 
 def train(config: TrainConfig | dict, *, data=None) -> Path:
     """Train a chunk policy; returns the path of the final ``RUN/checkpoint.pt``.
 
+    The run directory is locked while training (``RUN.lock``, :func:`~sril_trl.data.lock.output_lock`).
+    The dataset is checked first: its files against their recorded sizes (read-only), its floating entries
+    for NaN/inf (:func:`check_finite`), its task against ``config.task``; a non-finite loss stops training
+    with :class:`~sril_trl.errors.NonFiniteError` naming the step.
+
+    Threads: ``sril train`` runs with ``torch.set_num_threads(1)`` (its ``--threads`` default); from Python
+    the current ``torch.get_num_threads()`` is used unless ``config.threads`` is given. The count is saved in
+    the checkpoint and reused by ``resume`` (results are bit-exact only with the same count).
+
     Args:
         config: a :class:`TrainConfig` or a dict of its fields.
         data: overrides ``config.data`` (a dataset dir or a flat TED tensordict).
@@ -332,6 +381,15 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     cfg = TrainConfig(**config) if isinstance(config, dict) else dataclasses.replace(config)
     if data is not None:
         cfg.data = data
+    threads_before = torch.get_num_threads()
+    try:
+        with output_lock(cfg.out):
+            return _train(cfg)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(cfg: TrainConfig) -> Path:
     if cfg.preset not in PRESETS:
         raise ValueError(f"preset must be one of {PRESETS}, got {cfg.preset!r}")
     for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "val_samples"):
@@ -346,15 +404,33 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
         resumed = load_checkpoint(ckpt_path)
     elif cfg.resume:
         logger.warning("resume: no checkpoint in %s, starting from scratch", out)
+    saved_threads = (resumed or {}).get("train_config", {}).get("threads") if resumed is not None else None
+    if cfg.threads is None:
+        cfg.threads = int(saved_threads or torch.get_num_threads())
+    elif saved_threads is not None and int(saved_threads) != cfg.threads:
+        logger.warning("resume: %s was trained with %d threads, continuing with %d: the result will not be "
+                       "bit-identical to an uninterrupted run", out, saved_threads, cfg.threads)
+    if cfg.threads < 1:
+        raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    torch.set_num_threads(cfg.threads)
 
     flat, meta, data_dir = _load_source(cfg.data)
     policy_kwargs = cfg.policy_kwargs()
     if cfg.obs == "pixels" and meta.get("cameras") and "cameras" not in policy_kwargs:
         policy_kwargs["cameras"] = list(meta["cameras"])
     _check_dataset(flat, policy_kwargs, cfg.preset)
+    check_finite(flat)
     if resumed is not None:
         _check_resume(cfg, policy_kwargs, resumed["config"])
-    task = cfg.task or meta.get("task")
+    data_task = meta.get("task")
+    if cfg.task is not None and data_task is not None and cfg.task != data_task:
+        raise ValueError(
+            f"task {cfg.task!r} does not match the dataset's: {data_dir} holds demos of {data_task!r} "
+            "(the dataset's task decides; leave task unset)"
+        )
+    task = cfg.task or data_task
+    if resumed is not None and resumed.get("task") is not None and task is not None and resumed["task"] != task:
+        raise ValueError(f"resume: {ckpt_path} was trained for task {resumed['task']!r}, the data is {task!r}")
     gains = ServoGains.resolve(cfg.gains if cfg.gains is not None else meta.get("gains"))
 
     train_idx, val_idx = _split_episodes(flat, cfg.val_episodes, cfg.seed)
@@ -430,13 +506,19 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
         batch = dataset.sample(cfg.batch_size, gen).to(device)
         loss_td = loss_module(batch)
         loss = total_loss(loss_td)
+        loss_value = loss.item()
+        if not math.isfinite(loss_value):
+            raise NonFiniteError(
+                f"training loss is {loss_value} at step {step + 1} of {out}; stopped (checkpoints written "
+                "before it are kept); check the data, lower lr or grad_clip"
+            )
         optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
         optim.step()
         step += 1
         bar.update(1)
-        window.setdefault("loss", []).append(loss.item())
+        window.setdefault("loss", []).append(loss_value)
         window.setdefault("grad_norm", []).append(float(grad_norm))
         for k in ("loss_reconstruction", "loss_kl"):
             if k in loss_td.keys():

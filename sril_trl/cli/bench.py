@@ -1,17 +1,13 @@
 """``sril bench``: the paper's Table I side by side (record, train ACT and SRIL, evaluate four rows)."""
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 
+from sril_trl.cli.common import comma_list, json_object, positive_int
 
-def _ints(text: str) -> list[int]:
-    return [int(v) for v in text.split(",") if v]
-
-
-def _strs(text: str) -> list[str]:
-    return [v for v in text.split(",") if v]
+_ints = comma_list(int, "the list")
+_strs = comma_list(str, "the list")
 
 
 def register(sub) -> None:
@@ -21,19 +17,19 @@ def register(sub) -> None:
     p.add_argument("--variants", type=_strs, default=["act_chunk", "act_te", "sril_no_sil", "sril"])
     p.add_argument("--obs", choices=("state", "pixels"), default="state")
     p.add_argument("--train-seeds", type=_ints, default=[0])
-    p.add_argument("--demos", type=int, default=50)
-    p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per row")
+    p.add_argument("--demos", type=positive_int, default=50, help="recorded demos per task")
+    p.add_argument("--episodes", type=positive_int, default=50, help="evaluation episodes per row")
     p.add_argument("--eval-seed", type=int, default=100_000)
-    p.add_argument("--steps", type=int, default=2000, help="training steps per policy")
+    p.add_argument("--steps", type=positive_int, default=2000, help="training steps per policy")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--chunk-size", type=int, default=100)
     p.add_argument("--d-model", type=int, default=256)
-    p.add_argument("--policy", type=json.loads, default={}, help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\'')
-    p.add_argument("--diffusion", type=json.loads, default={},
+    p.add_argument("--policy", type=json_object, default={}, help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\'')
+    p.add_argument("--diffusion", type=json_object, default={},
                    help='JSON training overrides for the diffusion rows, e.g. \'{"steps": 18000, "batch_size": 32, '
                         '"policy": {"dec_layers": 4}}\'')
-    p.add_argument("--spam", type=json.loads, default={}, help='JSON SPAMDownsample kwargs, e.g. \'{"fm": 5}\'')
+    p.add_argument("--spam", type=json_object, default={}, help='JSON SPAMDownsample kwargs, e.g. \'{"fm": 5}\'')
     p.add_argument("--resimulate", "--spam-resimulate", dest="resimulate", action="store_true",
                    help="train SRIL on the simulator's replays of the accelerated demos, on each --gains setting "
                    "(see sril downsample --resimulate; needed for non-stock servos)")
@@ -44,8 +40,8 @@ def register(sub) -> None:
     p.add_argument("--calibrate", action="store_true",
                    help="the sril row uses COT/MCOD picked on validation seeds (sril calibrate) per checkpoint")
     p.add_argument("--calibrate-episodes", type=int, default=20, help="validation episodes per calibration setting")
-    p.add_argument("--offload", type=json.loads, default={}, help='JSON SRILOffload kwargs for the sril row')
-    p.add_argument("--task-offload", type=json.loads, default={},
+    p.add_argument("--offload", type=json_object, default={}, help='JSON SRILOffload kwargs for the sril row')
+    p.add_argument("--task-offload", type=json_object, default={},
                    help='JSON per-task SRILOffload kwargs, e.g. \'{"transfer_cube": {"cot": 0.8}}\'')
     p.add_argument("--root", default="benchmarks/results")
     p.add_argument("--cache", default="runs/bench", help="datasets and checkpoints")

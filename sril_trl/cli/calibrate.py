@@ -1,18 +1,11 @@
 """``sril calibrate``: choose COT (and MCOD) for a checkpoint on validation seeds (RUN/calibration.json)."""
 from __future__ import annotations
 
+from sril_trl.cli.common import comma_list, positive_int
 from sril_trl.cli.downsample import add_gains_argument
 
-
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(v) for v in text.split(",") if v]
-    except ValueError:
-        raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
-
-
-def _ints(text: str) -> list[int]:
-    return [int(v) for v in text.split(",") if v]
+_floats = comma_list(float, "--cots")
+_ints = comma_list(int, "--mcods")
 
 
 def register(sub) -> None:
@@ -23,7 +16,7 @@ def register(sub) -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--cots", type=_floats, default=list(DEFAULT_COTS), help="COT values (default %(default)s)")
     p.add_argument("--mcods", type=_ints, default=[10], help="MCOD values (default %(default)s)")
-    p.add_argument("--episodes", type=int, default=20, help="validation episodes per setting (default %(default)s)")
+    p.add_argument("--episodes", type=positive_int, default=20, help="validation episodes per setting (default %(default)s)")
     p.add_argument("--seed", type=int, default=VALIDATION_SEED, help="first validation seed (default %(default)s)")
     p.add_argument("--tolerance", type=float, default=0.02,
                    help="allowed success drop against act_te (default %(default)s = 2 points)")

@@ -11,19 +11,21 @@ from __future__ import annotations
 import shlex
 import sys
 
+from sril_trl.cli.common import positive_int
+
 #: small settings that train in a few minutes each on 2 CPU cores (the benchmark's CPU config)
 DEMO_POLICY = {"nheads": 4, "enc_layers": 2, "ff_dim": 256}
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="record, train small ACT and SRIL policies, print the Table I rows")
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--task", default="transfer_cube")
-    p.add_argument("--demos", type=int, default=30)
-    p.add_argument("--steps", type=int, default=3000, help="training steps per policy")
+    p.add_argument("--out", default="runs/demo", help="cache and results folder")
+    p.add_argument("--task", default="transfer_cube", help="task")
+    p.add_argument("--demos", type=positive_int, default=30, help="recorded demos")
+    p.add_argument("--steps", type=positive_int, default=3000, help="training steps per policy")
     p.add_argument("--paper-spam", action="store_true",
                    help="train SRIL on the SPAM-downsampled recordings (no re-simulation)")
-    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes per row")
+    p.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per row")
     p.set_defaults(func=run)
 
 

@@ -114,18 +114,9 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from sril_trl.data.accelerate import downsample_dataset, make_accelerator
 
-    try:
-        if args.method == "spam":
-            method = spam_from_args(args)
-        else:
-            method = make_accelerator(args.method, proxy=args.proxy)
-    except ValueError as err:
-        raise SystemExit(f"sril downsample: {err}") from None
-    try:
-        summary = downsample_dataset(args.data, args.out, method, plot=args.plot, overwrite=args.overwrite,
-                                     resimulate=args.resimulate, gains=args.gains)
-    except (ValueError, FileExistsError) as err:
-        raise SystemExit(f"sril downsample: {err}") from None
+    method = spam_from_args(args) if args.method == "spam" else make_accelerator(args.method, proxy=args.proxy)
+    summary = downsample_dataset(args.data, args.out, method, plot=args.plot, overwrite=args.overwrite,
+                                 resimulate=args.resimulate, gains=args.gains)
     print(f"{args.out}: {args.method} kept {summary['kept']} / {summary['original']} steps "
           f"({100 * summary['kept_ratio']:.1f}%) of {len(summary['episodes'])} episodes")
     return 0

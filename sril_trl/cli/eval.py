@@ -5,6 +5,7 @@ import json
 import logging
 from pathlib import Path
 
+from sril_trl.cli.common import positive_int
 from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
 
 logger = logging.getLogger(__name__)
@@ -25,11 +26,11 @@ def offload_kwargs(args) -> dict:
 def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a trained policy (success, stages, time, policy calls)")
     p.add_argument("--run", required=True, help="run directory or checkpoint file")
-    p.add_argument("--task", required=True)
-    p.add_argument("--variant", choices=("act_chunk", "act_te", "sril"), default="sril")
-    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--task", required=True, help="task to evaluate on (must be the checkpoint's)")
+    p.add_argument("--variant", choices=("act_chunk", "act_te", "sril"), default="sril", help="execution mode")
+    p.add_argument("--episodes", type=positive_int, default=50, help="evaluation episodes")
     p.add_argument("--seed", type=int, default=100_000, help="first episode seed")
-    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--max-steps", type=positive_int, default=None, help="episode length (default: the task's)")
     p.add_argument("--video", default=None, help="save the first episode as .mp4 or .gif")
     p.add_argument("--out", default=None, help="JSON report path")
     from sril_trl.cli.downsample import add_gains_argument

@@ -4,31 +4,24 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from sril_trl.cli.common import parse_image_size, positive_int
 from sril_trl.cli.downsample import add_gains_argument, add_spam_arguments, spam_from_args
 
 logger = logging.getLogger(__name__)
 
 
-def parse_image_size(text: str) -> tuple[int, int]:
-    """``"120x160"`` -> (120, 160)."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"image size must look like HxW (e.g. 120x160), got {text!r}") from None
-    return h, w
-
-
 def register(sub) -> None:
     p = sub.add_parser("record", help="record scripted expert demonstrations")
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=50, help="successful demos to keep")
+    p.add_argument("--task", required=True, help="task name")
+    p.add_argument("--episodes", type=positive_int, default=50, help="successful demos to keep")
     p.add_argument("--out", required=True, help="dataset folder to create")
-    p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument("--obs", choices=("state", "pixels"), default="state", help="observation mode")
     p.add_argument("--cameras", default="top", help="comma-separated camera names (pixels)")
-    p.add_argument("--image-size", default="480x640", type=parse_image_size)
+    p.add_argument("--image-size", default="480x640", type=parse_image_size, metavar="HxW",
+                   help="recorded image size (pixels)")
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     add_gains_argument(p, help_text="servos the joint replays run on: stock, high or arm=A,gripper=G,damping=D,"
                        "force=F (default: %(default)s)")
     p.add_argument(

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from sril_trl.cli.common import comma_list, positive_int
 from sril_trl.cli.eval import add_offload_arguments, offload_kwargs
 from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
 
@@ -11,8 +12,9 @@ def register(sub) -> None:
     p = sub.add_parser("sweep-cot", help="success and time against COT for one checkpoint (Fig. 5)")
     p.add_argument("--run", required=True)
     p.add_argument("--task", required=True)
-    p.add_argument("--cots", default="0.3,0.5,0.7,0.8,0.9,0.95,1.0", help="comma-separated COT values")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--cots", type=comma_list(float, "--cots"), default="0.3,0.5,0.7,0.8,0.9,0.95,1.0",
+                   help="comma-separated COT values")
+    p.add_argument("--episodes", type=positive_int, default=20, help="episodes per COT")
     p.add_argument("--seed", type=int, default=200_000, help="first episode seed (validation seeds)")
     p.add_argument("--out", default="runs/sweep_cot", help="folder for sweep.json and sweep.png")
     add_offload_arguments(p)
@@ -55,7 +57,7 @@ def run(args) -> int:
     from sril_trl.evaluation import sweep_cot
     from sril_trl.modules import load_policy
 
-    cots = [float(c) for c in args.cots.split(",") if c]
+    cots = args.cots
     kwargs = offload_kwargs(args)
     kwargs.pop("cot", None)
     policy = apply_sampler_arguments(load_policy(args.run, task=args.task), args)

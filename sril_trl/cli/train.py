@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from sril_trl.errors import UserError
 from sril_trl.modules import CHECKPOINT_NAME
 
 logger = logging.getLogger(__name__)
@@ -59,7 +60,8 @@ def register(subparsers) -> None:
     p.add_argument("--backbone", choices=("resnet18", "resnet34"))
     p.add_argument("--pretrained-backbone", help="local torchvision ResNet state dict (.pt)")
     p.add_argument("--cameras", nargs="+", help="cameras (pixels; default: the dataset's)")
-    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"), help="backbone input size (default 120 160)")
+    p.add_argument("--image-size", nargs="+", metavar="HxW",
+                   help="backbone input size (default 120x160; the older form H W is accepted too)")
     p.add_argument("--kl-weight", type=float, help="act preset KL weight (default 10)")
     add_sampler_arguments(p)
     p.add_argument("--val-episodes", type=int, help="held-out validation episodes (default 1)")
@@ -68,7 +70,7 @@ def register(subparsers) -> None:
     p.add_argument("--ckpt-every", type=int, help="checkpoint period in steps (default 500)")
     p.add_argument("--log-every", type=int)
     p.add_argument("--seed", type=int)
-    p.add_argument("--task", help="task name saved with the policy (default: the dataset's)")
+    p.add_argument("--task", help="expected task: must be the dataset's, which decides (default: the dataset's)")
     from sril_trl.cli.downsample import gains_type
 
     p.add_argument("--gains", type=gains_type,
@@ -93,28 +95,35 @@ def apply_sampler_arguments(policy, args):
     if sampler is None and steps is None:
         return policy
     if not hasattr(policy, "set_sampler"):
-        raise SystemExit(f"--sampler/--inference-steps apply to diffusion policies; {args.run!r} is "
-                         f"preset {policy.config['preset']!r}")
+        raise UserError(f"--sampler/--inference-steps apply to diffusion policies; {args.run!r} is "
+                        f"preset {policy.config['preset']!r}")
     return policy.set_sampler(sampler, steps)
 
 
 def config_from_args(args: argparse.Namespace):
     """The TrainConfig of parsed ``sril train`` arguments (on --resume: the run's, updated by the given flags)."""
+    from pathlib import Path
+
+    from sril_trl.cli.common import image_size_arg
     from sril_trl.modules import load_checkpoint
     from sril_trl.train import TrainConfig
 
-    base = {}
-    if args.resume:
+    if isinstance(getattr(args, "image_size", None), list):
         try:
-            base = dict(load_checkpoint(f"{args.out}/{CHECKPOINT_NAME}").get("train_config", {}))
-        except FileNotFoundError:
-            base = {}
+            args.image_size = list(image_size_arg(args.image_size))
+        except argparse.ArgumentTypeError as err:
+            raise UserError(str(err)) from None
+    base = {}
+    if args.resume and (Path(args.out) / CHECKPOINT_NAME).exists():
+        base = dict(load_checkpoint(f"{args.out}/{CHECKPOINT_NAME}").get("train_config", {}))
         base = {k: v for k, v in base.items() if k in TrainConfig.__dataclass_fields__}
         if isinstance(base.get("data"), str) and base["data"].startswith("<in-memory"):
             base.pop("data")
     given = {k: getattr(args, k) for k in _TRAIN_ARGS if getattr(args, k, None) is not None}
     policy = dict(base.get("policy", {}))
     policy.update({v: getattr(args, k) for k, v in _POLICY_ARGS.items() if getattr(args, k, None) is not None})
+    if getattr(args, "threads", None) is not None:  # the global --threads, when given explicitly
+        given["threads"] = args.threads
     config = {**base, **given, "policy": policy, "resume": args.resume, "progress": not args.no_progress}
     return TrainConfig(**config)
 
@@ -124,11 +133,6 @@ def run(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     if config.data is None:
-        raise SystemExit("sril train: --data DIR is required (unless --resume finds a run that names it)")
-    try:
-        path = train(config)
-    except (ValueError, KeyError, FileExistsError, FileNotFoundError) as err:
-        logger.error("sril train: %s", err.args[0] if err.args else err)
-        return 2
-    print(path)
+        raise UserError("--data DIR is required (unless --resume finds a run that names it)")
+    print(train(config))
     return 0

@@ -81,11 +81,21 @@ def downsample_dataset(
     adds ``"downsample"`` (method, parameters, kept counts; ``"spam"`` too for SPAM, as before) and
     ``"gains"`` (the servos its observations come from).
     """
+    if Path(out).resolve() == Path(data_dir).resolve():
+        raise ValueError("the output dataset must differ from the source (--out equals --data)")
+    from sril_trl.data.lock import output_lock
+
+    with output_lock(out):
+        return _downsample(Path(data_dir), Path(out), method, plot=plot, overwrite=overwrite,
+                           resimulate=resimulate, gains=gains)
+
+
+def _downsample(data_dir: Path, out: Path, method: EpisodeDownsample, *, plot, overwrite, resimulate, gains) -> dict:
     from sril_trl.data import load_demos, load_meta, save_demos
     from sril_trl.envs import ServoGains
 
-    if Path(out).resolve() == Path(data_dir).resolve():
-        raise ValueError("the output dataset must differ from the source (--out equals --data)")
+    if Path(out).exists() and not overwrite:  # before any work
+        raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
     data = load_demos(data_dir)[:]
     data = data.exclude("index")  # storage indices of a source buffer, meaningless in the output
     meta = dict(load_meta(data_dir))

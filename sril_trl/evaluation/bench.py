@@ -23,6 +23,7 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -36,6 +37,7 @@ from typing import Sequence
 import torch
 
 from sril_trl.data.demos import atomic_write_json
+from sril_trl.data.lock import output_lock
 from sril_trl.envs.control import ServoGains, parse_gains
 
 __all__ = ["ROWS", "ROW_NAMES", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
@@ -233,8 +235,19 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
 
 
 def run_bench(cfg: BenchConfig, command: str = "") -> dict:
-    """Run (or resume) the benchmark; returns the summary written to ``<root>/<name>/summary.json``."""
+    """Run (or resume) the benchmark; returns the summary written to ``<root>/<name>/summary.json``.
+
+    The results folder and the cache folder are locked while it runs (``<folder>.lock``): a second bench of
+    the same name is refused.
+    """
     all_gains = check_config(cfg)
+    with contextlib.ExitStack() as stack:
+        for folder in dict.fromkeys([cfg.out.resolve(), cfg.work.resolve()]):
+            stack.enter_context(output_lock(folder))
+        return _run_bench(cfg, all_gains, command)
+
+
+def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], command: str) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     rows = []
     baselines = [v for v in cfg.variants if ROWS[v][0] != "sril"]

@@ -22,11 +22,17 @@ from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
 from sril_trl import keys
+from sril_trl.errors import UserError
 from sril_trl.envs import ServoGains, get_task, make_env
 from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
 from sril_trl.transforms.offload import SRILOffload, episode_totals
 
-__all__ = ["VARIANTS", "TimedPolicy", "policy_gains", "make_eval_env", "run_episode", "evaluate"]
+__all__ = ["VARIANTS", "TimedPolicy", "policy_gains", "make_eval_env", "run_episode", "evaluate",
+           "EvaluationError"]
+
+
+class EvaluationError(UserError, RuntimeError):
+    """Every episode of an evaluation failed (a policy or simulator error, not a task failure)."""
 
 logger = logging.getLogger(__name__)
 
@@ -152,7 +158,12 @@ def evaluate(
     Returns ``{"task", "variant", "offload", "policy", "gains", "episodes": [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
     episode as MP4/GIF (rendered from the ``top`` camera; offloaded steps repeat the last frame).
+
+    An episode whose rollout raises fails alone (``error`` in its entry); when every episode raises,
+    :class:`EvaluationError` (with the first error) is raised instead of a report.
     """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
     task_obj = get_task(task)
     policy_task = getattr(policy, "task", None)
     if policy_task is not None and policy_task != task:
@@ -173,6 +184,11 @@ def evaluate(
         bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
     offload = env.transform.config
     env.close()
+    if all(r.error is not None for r in results):
+        raise EvaluationError(
+            f"all {episodes} evaluation episodes of {task}/{variant} failed with an error; the first "
+            f"(seed {results[0].seed}): {results[0].error}"
+        )
     return {
         "task": task,
         "variant": variant,

@@ -7,6 +7,11 @@ A checkpoint is a ``torch.save``'d dict: ``format``, ``config`` (``make_policy``
 (lowest validation loss); it is written to a temporary file first, then renamed (``os.replace``),
 so a half-written checkpoint never replaces a good one.
 
+Each checkpoint ``NAME.pt`` has a sidecar ``NAME.pt.sha256`` (``sha256sum`` format, written atomically after
+it) checked on load: a truncated, overwritten or bit-flipped file is an error naming it
+(:class:`~sril_trl.errors.DataIntegrityError`). Checkpoints written before the sidecars existed load with an
+info log. Files are read with ``torch.load(weights_only=True)`` only.
+
 Examples:
     >>> import tempfile, torch
     >>> from sril_trl.modules import make_policy, load_policy, policy_checkpoint, save_checkpoint
@@ -14,20 +19,25 @@ Examples:
     >>> path = save_checkpoint(policy_checkpoint(policy), tempfile.mkdtemp() + "/checkpoint.pt")
     >>> load_policy(path, task="transfer_cube").training
     False
+    >>> checksum_path(path).read_text().split()[1] == path.name
+    True
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
+import pickle
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
+from sril_trl.errors import DataIntegrityError
 from sril_trl.modules.policy import ChunkPolicy, make_policy
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "policy_checkpoint", "save_checkpoint",
-           "load_checkpoint", "load_policy", "resolve_checkpoint"]
+           "load_checkpoint", "load_policy", "resolve_checkpoint", "checksum_path", "file_sha256"]
 
 logger = logging.getLogger(__name__)
 
@@ -50,16 +60,41 @@ def policy_checkpoint(policy: ChunkPolicy, **extra) -> dict:
     }
 
 
+def checksum_path(path: str | Path) -> Path:
+    """The checksum sidecar of a checkpoint file: ``NAME.sha256`` beside it."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def save_checkpoint(checkpoint: dict, path: str | Path) -> Path:
-    """Write ``checkpoint`` to ``path`` atomically (temporary file + ``os.replace``)."""
+    """Write ``checkpoint`` to ``path`` atomically (temporary file + ``os.replace``), then its sha256
+    sidecar (:func:`checksum_path`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(checkpoint, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    _write_atomic(path, lambda f: torch.save(checkpoint, f))
+    line = f"{file_sha256(path)}  {path.name}\n".encode()
+    _write_atomic(checksum_path(path), lambda f: f.write(line))
     return path
 
 
@@ -75,9 +110,34 @@ def resolve_checkpoint(path: str | Path) -> Path:
     return path
 
 
+def _verify(path: Path) -> None:
+    sidecar = checksum_path(path)
+    if not sidecar.exists():
+        logger.info("%s has no checksum sidecar (%s; written by an older sril_trl): loaded unverified",
+                    path, sidecar.name)
+        return
+    recorded = sidecar.read_text().split()
+    if not recorded or len(recorded[0]) != 64:
+        raise DataIntegrityError(f"{sidecar} is not a sha256 checksum file (the checkpoint {path} cannot be verified)")
+    if file_sha256(path) != recorded[0]:
+        raise DataIntegrityError(
+            f"checkpoint {path} does not match its checksum {sidecar.name} (corrupted or modified after saving)"
+        )
+
+
 def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    """The checkpoint dict of a run directory or ``.pt`` file, checksum-verified (when it has a sidecar)."""
     path = resolve_checkpoint(path)
-    checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    _verify(path)
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, EOFError, ValueError, OSError, AttributeError,
+            ImportError, IndexError, KeyError, TypeError) as err:
+        # never relay torch's advice to retry with weights_only=False (it would run arbitrary code)
+        reason = "unreadable torch archive" if "weights_only" in str(err) else str(err).splitlines()[0][:200]
+        raise DataIntegrityError(
+            f"checkpoint {path} cannot be read (truncated or corrupted: {type(err).__name__}: {reason})"
+        ) from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{str(path)!r} is not a sril_trl policy checkpoint (format {CHECKPOINT_FORMAT!r})")
     return checkpoint

@@ -1,0 +1,69 @@
+"""Argument types shared by the ``sril`` subcommands.
+
+Examples:
+    >>> parse_image_size("120x160")
+    (120, 160)
+    >>> image_size_arg(["120", "160"]), image_size_arg(["96x128"])
+    ((120, 160), (96, 128))
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    """``"120x160"`` -> (120, 160) (``argparse.ArgumentTypeError`` otherwise)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must look like HxW (e.g. 120x160), got {text!r}") from None
+    if h < 1 or w < 1:
+        raise argparse.ArgumentTypeError(f"image size must be positive, got {text!r}")
+    return h, w
+
+
+def image_size_arg(values: list[str]) -> tuple[int, int]:
+    """``--image-size HxW``, or the older two-int form ``--image-size H W``."""
+    if len(values) == 1:
+        return parse_image_size(values[0])
+    if len(values) == 2 and all(v.isdigit() for v in values):
+        return parse_image_size("x".join(values))
+    raise argparse.ArgumentTypeError(f"--image-size takes HxW (e.g. 120x160), got {' '.join(values)!r}")
+
+
+def comma_list(kind, what: str):
+    """An argparse type: comma-separated values converted by ``kind`` (one-line error naming ``what``)."""
+
+    def parse(text: str) -> list:
+        try:
+            return [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{what} must be comma-separated {kind.__name__}s, got {text!r}") from None
+
+    parse.__name__ = f"{kind.__name__}_list"
+    return parse
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an int >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def json_object(text: str) -> dict:
+    """An argparse type: a JSON object (``'{"enc_layers": 2}'``)."""
+    import json
+
+    try:
+        value = json.loads(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r} ({err})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object ({{...}}), got {text!r}")
+    return value
