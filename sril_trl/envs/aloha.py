@@ -330,9 +330,15 @@ class AlohaEnv(EnvBase):
         expected = self.action_spec.shape
         if action.shape != expected:
             raise ValueError(f"'action' must have shape {list(expected)}, got {list(action.shape)}")
+        if not action.is_floating_point():
+            raise TypeError(f"'action' must be a floating-point tensor (float32), got {action.dtype}")
+        if action.dtype != torch.float32:
+            action = action.to(torch.float32)  # the spec's dtype: a float64 beyond its range becomes inf here
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError(
+                f"'action' has non-finite values (or values beyond the float32 range): {action.tolist()}"
+            )
         action = action.detach().cpu().numpy().astype(np.float64)
-        if not np.isfinite(action).all():
-            raise ValueError(f"'action' has non-finite values: {action.tolist()}")
         skip = tensordict.get(keys.SKIP_RENDER, None)
         render = not (skip is not None and bool(skip.any()))
         self._apply_action(action)

@@ -56,6 +56,7 @@ from sril_trl.keys import (
     STAGE,
     SUCCESS,
 )
+from sril_trl.transforms.ensemble import ChunkEnsemble
 
 __all__ = ["SRILOffload", "episode_totals", "DIAG_KEY"]
 
@@ -76,13 +77,21 @@ class _Plan(NamedTuple):
 
 
 class _State:
-    """Per-env runtime buffers; a plain object because ``nn.Module`` attribute writes are slow."""
+    """Runtime state: the ensemble buffers and the pending plan (a plain object: ``nn.Module`` attribute
+    writes are slow). ``buf`` is the ensemble's buffer."""
 
-    __slots__ = ("buf", "plan", "zeros", "ones", "decay", "neg_weights", "one_step")
+    __slots__ = ("ensemble", "plan")
 
-    def __init__(self):
-        for name in self.__slots__:
-            setattr(self, name, None)
+    def __init__(self, ensemble: ChunkEnsemble):
+        self.ensemble, self.plan = ensemble, None
+
+    @property
+    def buf(self) -> torch.Tensor | None:
+        return self.ensemble.buf
+
+    @buf.setter
+    def buf(self, value: torch.Tensor | None) -> None:
+        self.ensemble.buf = value
 
 
 class SRILOffload(Transform):
@@ -248,10 +257,8 @@ class SRILOffload(Transform):
         self.max_keys = tuple(max_keys)
         self.any_keys = tuple(any_keys)
         self._offload_len = min(self.mcod, K - 1)
-        # the buffer's last dim: S (A) | W | c | s1 (A) | s2 (A): weighted sum of the predictions,
-        # weight sum, number of predictions, sum and sum of squares of the predictions
-        self._S, self._W, self._stats = slice(0, A), slice(A, A + 1), slice(A + 1, 3 * A + 2)
-        self._state = _State()
+        # the online ensemble (sril_trl.transforms.ensemble): S | W | c | s1 | s2 per env and future step
+        self._state = _State(ChunkEnsemble(K, A, self.m, cor_dims=n_cor, open_loop=mode == "act_chunk"))
         self._env_info: dict | None = None
 
     # ------------------------------------------------------------------ construction
@@ -309,7 +316,7 @@ class SRILOffload(Transform):
 
     def clone(self) -> SRILOffload:
         out = super().clone()
-        out._state = _State()  # a copy gets its own (empty) per-env buffers
+        out._state = _State(self._state.ensemble.empty_copy())  # a copy gets its own (empty) per-env buffers
         out._env_info = None
         return out
 
@@ -371,23 +378,8 @@ class SRILOffload(Transform):
 
     # ------------------------------------------------------------------ buffers
     def _ensure_buffer(self, n_envs: int, device, dtype) -> torch.Tensor:
-        """The [N, K, F] buffer on ``device``/``dtype`` (kept if it exists, else zeros) and its constants."""
-        A, K, state = self.action_dim, self.chunk_size, self._state
-        buf = state.buf
-        if buf is not None and buf.shape[0] == n_envs and buf.device == device and buf.dtype == dtype:
-            return buf
-        if buf is None or buf.shape[0] != n_envs:
-            buf = torch.zeros(n_envs, K, 3 * A + 2, dtype=dtype, device=device)
-        else:
-            buf = buf.to(device=device, dtype=dtype)
-        state.buf = buf
-        state.zeros = torch.zeros_like(buf)  # source of the zero tail when shifting; never written
-        state.ones = torch.ones(n_envs, K, 1, dtype=dtype, device=device)
-        state.decay = torch.ones(3 * A + 2, dtype=dtype, device=device)
-        state.decay[: A + 1] = math.exp(-self.m)  # S and W: older predictions' weights times exp(-m)
-        state.neg_weights = (-self._dispersion_weights).to(device=device, dtype=dtype)
-        state.one_step = torch.ones(n_envs, dtype=torch.int64, device=device)
-        return buf
+        """The ensemble's [N, K, F] buffer on ``device``/``dtype`` (kept if it exists, else zeros)."""
+        return self._state.ensemble.ensure(n_envs, device, dtype, self._dispersion_weights)
 
     def _info(self) -> dict:
         info = self._env_info
@@ -434,38 +426,13 @@ class SRILOffload(Transform):
         return {"sub_step": step, "direct": True}
 
     def _add_chunk(self, buf: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """The buffer after adding the newest prediction ``x`` [N, K, A] (one fused update)."""
-        ones = self._state.ones
-        update = torch.cat([x, ones, ones, x, x * x], -1)
-        if self.mode == "act_chunk":  # open loop: the newest chunk alone (the previous one is used up)
-            return update
-        return torch.addcmul(update, buf, self._state.decay)
+        return self._state.ensemble.add(buf, x)
 
     def _cor_next(self, buf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """COR [N] and number of covering predictions [N, 1] of the next step (buffer index 1)."""
-        if self.chunk_size == 1:
-            zeros = buf.new_zeros(buf.shape[0])
-            return zeros, zeros.unsqueeze(-1)
-        count, s1, s2 = buf[:, 1, self._stats].split([1, self.action_dim, self.action_dim], -1)
-        if self.cor_dims != self.action_dim:
-            s1, s2 = s1[:, : self.cor_dims], s2[:, : self.cor_dims]
-        # c s2 - s1^2 = c^2 var (population; float64 sums: the cancellation error on the std is
-        # ~1e-8 |a|, far below any dispersion that matters); sqrt(.) / c @ -1/(n sigma) = -D
-        var_c2 = torch.addcmul(s2 * count, s1, s1, value=-1).clamp_min_(0)
-        cor = torch.exp(torch.mv(var_c2.sqrt_() / count, self._state.neg_weights))
-        return cor, count
+        return self._state.ensemble.cor_next(buf)
 
     def _shift(self, buf: torch.Tensor, executed: int | torch.Tensor) -> torch.Tensor:
-        """Advance every env's buffer by the number of steps it executed."""
-        n, K, F = buf.shape
-        if isinstance(executed, int):
-            if executed >= K:
-                return self._state.zeros.clone()
-            return torch.cat([buf[:, executed:], self._state.zeros[:, :executed]], 1)
-        index = torch.arange(K, device=buf.device).unsqueeze(0) + executed.unsqueeze(-1)
-        valid = (index < K).unsqueeze(-1)
-        shifted = buf.gather(1, index.clamp_max_(K - 1).unsqueeze(-1).expand(n, K, F))
-        return shifted * valid
+        return self._state.ensemble.shift(buf, executed)
 
     # ------------------------------------------------------------------ env hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -516,8 +483,16 @@ class SRILOffload(Transform):
             raise TypeError(f"SRILOffload: {self.chunk_key!r} must be floating point, got {chunk.dtype}")
         if not math.isfinite(chunk.sum().item()):  # one reduction; NaN/inf anywhere makes the sum non-finite
             bad = (~torch.isfinite(chunk.reshape(n, -1))).any(-1).nonzero().flatten().tolist()
+            if bad:
+                raise ValueError(f"SRILOffload: {self.chunk_key!r} contains NaN/inf in env rows {bad}")
+            # every value is finite but the sum overflows: values near the dtype's limit, far from any action
+            flat = chunk.reshape(n, -1).double().abs()
+            row_sums = flat.sum(-1)
+            rows = (row_sums > torch.finfo(chunk.dtype).max).nonzero().flatten().tolist()
+            rows = rows or [int(row_sums.argmax())]
             raise ValueError(
-                f"SRILOffload: {self.chunk_key!r} contains NaN/inf (or overflows) in env rows {bad}"
+                f"SRILOffload: {self.chunk_key!r} overflows {chunk.dtype} (finite values up to "
+                f"{float(flat.max()):.3g}) in env rows {rows}; actions must be in physical units"
             )
 
         buf = self._ensure_buffer(n, chunk.device, torch.float64)
@@ -538,9 +513,9 @@ class SRILOffload(Transform):
         if outer is not None:  # an env the caller does not step may have no prediction: 0 / 0
             cor = cor.nan_to_num_(0.0)
         if self.mode == "act_te":
-            n_max, n_plan = 1, self._state.one_step
+            n_max, n_plan = 1, self._state.ensemble.one_step
         elif self.mode == "act_chunk":
-            n_max, n_plan = K, self._state.one_step * K
+            n_max, n_plan = K, self._state.ensemble.one_step * K
         else:
             offload = (cor > self.cot) & (count[:, 0] >= self.mced)
             if outer is not None:
@@ -548,10 +523,10 @@ class SRILOffload(Transform):
             if bool(offload.any()):
                 n_max, n_plan = 1 + self._offload_len, 1 + offload.long() * self._offload_len
             else:
-                n_max, n_plan = 1, self._state.one_step
+                n_max, n_plan = 1, self._state.ensemble.one_step
         if outer is not None:
             n_plan = n_plan * outer
-        actions = new[:, :n_max, self._S] / new[:, :n_max, self._W]
+        actions = self._state.ensemble.mean(new, n_max)
         if actions.dtype != info["action_dtype"]:
             actions = actions.to(info["action_dtype"])
         self._state.plan = _Plan(actions, n_plan, n_max, cor, outer)
