@@ -57,7 +57,7 @@ from torch import nn
 from torchrl.objectives import DiffusionBCLoss
 
 from sril_trl import keys
-from sril_trl.modules.policy import ChunkPolicy, ChunkTransformer, _sinusoid_1d
+from sril_trl.modules.policy import ChunkPolicy, ChunkTransformer, _sinusoid_1d, register_preset
 
 __all__ = [
     "BETA_SCHEDULES",
@@ -393,3 +393,6 @@ class MaskedDiffusionLoss(DiffusionBCLoss):
             error = (net.denoise(net.scheduler.add_noise(x0, noise, t), t, memory) - noise).pow(2)
         mask = None if pad is None else ~pad.reshape(n, k).to(error.device)
         return TensorDict({"loss_diffusion_bc": self._reduce_loss(error, mask=mask)}, batch_size=[])
+
+
+register_preset("diffusion", diffusion_config, DiffusionChunkNet, DiffusionPolicy)

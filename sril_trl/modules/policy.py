@@ -35,7 +35,7 @@ from __future__ import annotations
 import logging
 import math
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -384,6 +384,27 @@ class ChunkPolicy(TensorDictModule):
         return out
 
 
+class PresetEntry(NamedTuple):
+    """A policy preset built by another module: ``config(**preset kwargs)`` -> the extra config entries
+    (also passed to ``net_cls``), the network and the policy classes."""
+
+    config: Callable[..., dict]
+    net_cls: type
+    policy_cls: type
+
+
+#: presets registered by the modules that define them (``register_preset``; ``diffusion`` registers itself
+#: when ``sril_trl.modules`` is imported): this module never imports them
+PRESET_REGISTRY: dict[str, PresetEntry] = {}
+
+
+def register_preset(name: str, config: Callable[..., dict], net_cls: type, policy_cls: type) -> None:
+    """Make ``make_policy(name, ...)`` build ``policy_cls(net_cls(...))`` with ``config``'s extra settings."""
+    if name not in PRESETS:
+        raise ValueError(f"preset {name!r} is not one of {PRESETS}")
+    PRESET_REGISTRY[name] = PresetEntry(config, net_cls, policy_cls)
+
+
 def _check_choice(name, value, choices):
     if value not in choices:
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
@@ -493,14 +514,15 @@ def make_policy(
                   image_size=list(image_size), latent_dim=latent_dim, kl_weight=kl_weight,
                   env_state_dim=env_state_dim, task=task)
     net_cls, policy_cls, extra = ChunkTransformer, ChunkPolicy, {}
-    if preset == "diffusion":
-        from sril_trl.modules import diffusion  # imports this module
-
-        extra = diffusion.diffusion_config(
+    if preset not in ("sril", "act") and preset not in PRESET_REGISTRY:
+        raise ValueError(f"preset {preset!r} is not registered (import sril_trl.modules to register it)")
+    if preset in PRESET_REGISTRY:  # presets defined in other modules (diffusion), registered on import
+        entry = PRESET_REGISTRY[preset]
+        extra = entry.config(
             d_model=d_model, diffusion_steps=diffusion_steps, inference_steps=inference_steps,
             sampler=sampler, beta_schedule=beta_schedule, clip_sample=clip_sample)
         config.update(extra)
-        net_cls, policy_cls = diffusion.DiffusionChunkNet, diffusion.DiffusionPolicy
+        net_cls, policy_cls = entry.net_cls, entry.policy_cls
     net = net_cls(
         preset, obs, chunk_size=chunk_size, d_model=d_model, nheads=nheads, enc_layers=enc_layers,
         dec_layers=dec_layers, ff_dim=config["ff_dim"], dropout=dropout, backbone=backbone,

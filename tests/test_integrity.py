@@ -1,0 +1,279 @@
+"""Issue 16 "Nothing silently wrong": datasets, checkpoints, locks, non-finite data, env/transform checks."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sril_trl.data import export_act_hdf5, load_demos, load_episodes, load_meta, save_demos, verify_dataset
+from sril_trl.data.lock import lock_path, output_lock
+from sril_trl.data.synthetic import synthetic_dataset
+from sril_trl.errors import DataIntegrityError, LockedError, NonFiniteError
+from sril_trl.modules import load_checkpoint, load_policy, make_policy, policy_checkpoint, save_checkpoint
+from sril_trl.modules.checkpoint import checksum_path
+from sril_trl.train import TrainConfig, train
+
+TINY = dict(steps=2, batch_size=4, chunk_size=4, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+            eval_every=2, ckpt_every=2, log_every=1, progress=False)
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    path = tmp_path / "demos"
+    save_demos(synthetic_dataset([8, 9, 7], seed=2), path, {"task": "transfer_cube"})
+    return path
+
+
+def _action_file(path: Path) -> Path:
+    return path / "storage" / "action.memmap"
+
+
+# -- datasets -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("size", ["half", 0])
+def test_truncated_storage_file_is_an_error_and_left_alone(dataset, size):
+    file = _action_file(dataset)
+    full = file.stat().st_size
+    new = full // 2 if size == "half" else 0
+    os.truncate(file, new)
+    with pytest.raises(DataIntegrityError, match=rf"{file} is truncated: {new} bytes, {full} expected"):
+        load_demos(dataset)
+    with pytest.raises(DataIntegrityError, match="action.memmap is truncated"):
+        train(TrainConfig(data=str(dataset), out=str(dataset.parent / "run"), **TINY))
+    assert file.stat().st_size == new  # never padded on disk
+
+
+def test_missing_files_and_broken_json_name_the_file(dataset):
+    (dataset / "storage" / "episode.memmap").unlink()
+    with pytest.raises(DataIntegrityError, match=r"storage/episode.memmap is missing \(entry 'episode'"):
+        load_episodes(dataset)
+    (dataset / "storage" / "meta.json").unlink()
+    with pytest.raises(DataIntegrityError, match=r"demos/storage/meta.json is missing"):
+        load_episodes(dataset)
+    (dataset / "meta.json").write_text("{not json")
+    with pytest.raises(DataIntegrityError, match=r"demos/meta.json is not valid JSON"):
+        load_meta(dataset)
+
+
+def test_checksums_recorded_and_verified(dataset):
+    meta = load_meta(dataset)
+    assert meta["checksums"]["algorithm"] == "blake2b"
+    assert "action.memmap" in meta["checksums"]["files"]
+    assert verify_dataset(dataset)["checksums"] == "ok"
+    file = _action_file(dataset)
+    raw = bytearray(file.read_bytes())
+    raw[5] ^= 0x10  # a bit flip: same size
+    file.write_bytes(bytes(raw))
+    load_demos(dataset)  # sizes are fine: loads (checksums are checked on request)
+    with pytest.raises(DataIntegrityError, match=rf"{file} does not match its checksum"):
+        verify_dataset(dataset)
+    with pytest.raises(DataIntegrityError, match="does not match its checksum"):
+        load_demos(dataset, verify=True)
+
+
+def test_dataset_without_checksums_still_loads(dataset):
+    meta = json.loads((dataset / "meta.json").read_text())
+    del meta["checksums"]
+    (dataset / "meta.json").write_text(json.dumps(meta))
+    assert len(load_demos(dataset)) == 24
+    assert verify_dataset(dataset)["checksums"] == "not recorded"
+
+
+def test_readers_never_write_the_dataset(dataset):
+    before = _action_file(dataset).read_bytes()
+    data = load_episodes(dataset)
+    data["action"].fill_(7.0)  # copy-on-write mapping: stays in memory
+    del data
+    assert _action_file(dataset).read_bytes() == before
+    assert verify_dataset(dataset)["checksums"] == "ok"
+
+
+# -- non-finite data and losses -----------------------------------------------------------------------
+
+
+def test_nan_in_the_data_stops_training_before_it_starts(tmp_path):
+    data = synthetic_dataset([8, 9, 7], seed=2)
+    data["action"][10, 3] = float("nan")  # episode 1, its step 2
+    with pytest.raises(NonFiniteError, match=r"NaN/inf in 'action': 1 step\(s\), the first at flat step 10 "
+                                             r"\(episode 1, its step 2\)"):
+        train(TrainConfig(data=data, out=str(tmp_path / "run"), **TINY))
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_non_finite_loss_names_the_step(tmp_path, monkeypatch):
+    import sril_trl.train as train_module
+
+    real = train_module.total_loss
+    calls = []
+
+    def nan_at_step_2(td):
+        calls.append(1)
+        loss = real(td)
+        return loss * float("nan") if len(calls) == 2 else loss
+
+    monkeypatch.setattr(train_module, "total_loss", nan_at_step_2)
+    with pytest.raises(NonFiniteError, match=r"training loss is nan at step 2 of "):
+        train(TrainConfig(data=synthetic_dataset([8, 9, 7]), out=str(tmp_path / "run"), **{**TINY, "steps": 3}))
+
+
+# -- locks --------------------------------------------------------------------------------------------
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_second_writer_is_refused(tmp_path):
+    out = tmp_path / "cube"
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        lock_path(out).write_text(json.dumps({"pid": holder.pid, "host": os.uname().nodename}))
+        from sril_trl.data import record_demos
+
+        with pytest.raises(LockedError, match=rf"{lock_path(out)} is held by pid {holder.pid} on "):
+            record_demos("transfer_cube", 1, out, progress=False)
+        with pytest.raises(LockedError, match=rf"held by pid {holder.pid}"):
+            train(TrainConfig(data=synthetic_dataset([8, 9]), out=str(out), **TINY))
+        assert not out.exists() and not out.with_name("cube.partial").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_stale_lock_is_taken_over(tmp_path, caplog):
+    run = tmp_path / "run"
+    lock_path(run).write_text(json.dumps({"pid": _dead_pid(), "host": os.uname().nodename}))
+    with caplog.at_level(logging.WARNING):
+        train(TrainConfig(data=synthetic_dataset([8, 9]), out=str(run), **TINY))
+    assert "stale lock" in caplog.text
+    assert (run / "checkpoint.pt").exists() and not lock_path(run).exists()
+    with output_lock(run) as lock:  # free again
+        assert json.loads(lock.read_text())["pid"] == os.getpid()
+
+
+# -- record, export, task ------------------------------------------------------------------------------
+
+
+def test_resume_with_fewer_episodes_keeps_meta_consistent(tmp_path):
+    from sril_trl.data.record import PROGRESS_FILE, _config, record_demos
+    from sril_trl.envs import ServoGains
+
+    out = tmp_path / "cube"
+    partial = tmp_path / "cube.partial"
+    partial.mkdir()
+    for i in range(3):  # an interrupted run that had kept 3 episodes (seeds 0, 2, 3; seed 1 failed)
+        synthetic_dataset([5], seed=i).set("episode", torch.full((5,), i)).memmap(partial / f"ep_{i:05d}")
+    config = _config("transfer_cube", "state", ("top",), (480, 640), 0, None, ServoGains.resolve("stock"))
+    (partial / PROGRESS_FILE).write_text(json.dumps(
+        {"config": config, "attempts": 4, "kept_seeds": [0, 2, 3], "failed_seeds": [1]}))
+    meta = record_demos("transfer_cube", 2, out, progress=False)
+    assert (meta["episodes"], meta["seeds"], meta["attempts"], meta["failed_seeds"]) == (2, [0, 2], 3, [1])
+    assert meta["expert_success_rate"] == 2 / 3 and load_meta(out)["episode_lengths"] == [5, 5]
+
+
+def test_export_act_hdf5_refuses_to_mix_episodes(tmp_path):
+    pytest.importorskip("h5py")
+    export_act_hdf5(synthetic_dataset([4, 4, 4]), tmp_path)
+    with pytest.raises(FileExistsError, match=r"already holds 3 episode_\*.hdf5 file\(s\); pass overwrite=True"):
+        export_act_hdf5(synthetic_dataset([5, 5]), tmp_path)
+    export_act_hdf5(synthetic_dataset([5, 5]), tmp_path, overwrite=True)
+    assert sorted(p.name for p in tmp_path.glob("episode_*.hdf5")) == ["episode_0.hdf5", "episode_1.hdf5"]
+
+
+def test_the_dataset_task_decides(dataset, tmp_path):
+    with pytest.raises(ValueError, match=r"task 'bimanual_insertion' does not match the dataset's: .* holds demos "
+                                         r"of 'transfer_cube'"):
+        train(TrainConfig(data=str(dataset), out=str(tmp_path / "run"), task="bimanual_insertion", **TINY))
+    path = train(TrainConfig(data=str(dataset), out=str(tmp_path / "run"), **TINY))
+    ckpt = load_checkpoint(path)
+    assert ckpt["task"] == "transfer_cube" and ckpt["train_config"]["threads"] == torch.get_num_threads()
+
+
+# -- checkpoints --------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def checkpoint(tmp_path):
+    policy = make_policy("act", chunk_size=3, d_model=16, nheads=2, enc_layers=1, task="transfer_cube")
+    return save_checkpoint(policy_checkpoint(policy), tmp_path / "checkpoint.pt")
+
+
+def test_checkpoint_checksum_catches_a_bit_flip(checkpoint):
+    assert checksum_path(checkpoint).exists()
+    raw = bytearray(checkpoint.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    checkpoint.write_bytes(bytes(raw))
+    with pytest.raises(DataIntegrityError, match=rf"checkpoint {checkpoint} does not match its checksum "
+                                                 r"checkpoint.pt.sha256"):
+        load_policy(checkpoint)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "random"])
+def test_unreadable_checkpoints_name_the_file_and_never_advise_unsafe_loading(checkpoint, damage):
+    checksum_path(checkpoint).unlink()  # an older checkpoint: no sidecar
+    if damage == "truncate":
+        os.truncate(checkpoint, checkpoint.stat().st_size // 2)
+    else:
+        checkpoint.write_bytes(torch.randint(0, 256, (4096,), dtype=torch.uint8).numpy().tobytes())
+    with pytest.raises(DataIntegrityError, match=rf"checkpoint {checkpoint} cannot be read \(truncated or corrupted") as err:
+        load_policy(checkpoint.parent)
+    assert "weights_only" not in str(err.value)
+
+
+def test_checkpoint_without_sidecar_still_loads(checkpoint, caplog):
+    checksum_path(checkpoint).unlink()
+    with caplog.at_level(logging.INFO, logger="sril_trl.modules.checkpoint"):
+        assert load_policy(checkpoint).task == "transfer_cube"
+    assert "no checksum sidecar" in caplog.text
+
+
+# -- env and transform checks --------------------------------------------------------------------------
+
+
+def test_env_rejects_actions_float32_cannot_hold_and_non_float_actions():
+    from sril_trl.envs import make_env
+
+    env = make_env("transfer_cube", obs="state", seed=0, max_steps=5)
+    td = env.reset()
+    big = torch.zeros(14, dtype=torch.float64)
+    big[3] = 1e300
+    with pytest.raises(ValueError, match=r"non-finite values \(or values beyond the float32 range\)"):
+        env.step(td.clone().set("action", big))
+    for dtype in (torch.bool, torch.int64):
+        with pytest.raises(TypeError, match=rf"'action' must be a floating-point tensor \(float32\), got {dtype}"):
+            env.step(td.clone().set("action", torch.zeros(14, dtype=dtype)))
+    assert torch.isfinite(env.step(td.clone().set("action", torch.zeros(14)))["next", "observation", "last_action"]).all()
+
+
+def test_offload_reports_overflowing_rows():
+    from torchrl.envs import TransformedEnv
+
+    from sril_trl.envs import make_env
+    from sril_trl.transforms import SRILOffload
+
+    env = TransformedEnv(make_env("transfer_cube", obs="state", seed=0, max_steps=5), SRILOffload(4))
+    td = env.reset()
+    with pytest.raises(ValueError, match=r"overflows torch.float32 \(finite values up to 3e\+38\) in env rows \[0\]"):
+        env.step(td.set(("vla_action", "chunk"), torch.full((4, 14), 3e38)))
+
+
+def test_policy_module_does_not_import_diffusion():
+    import ast
+
+    import sril_trl.modules.policy as policy_module
+
+    tree = ast.parse(Path(policy_module.__file__).read_text())
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    names += [a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names]
+    assert not [n for n in names if "diffusion" in n]
