@@ -153,7 +153,7 @@ def test_image_size_takes_hxw_everywhere():
     ("bench", ["(default: 50)", "(default: 2000)", "(default: benchmarks/results)"]),
     ("demo", ["(default: runs/demo)", "(default: 30)", "(default: 10)"]),
     ("calibrate", ["(default 20)", "(default [10])"]),
-    ("train", ["(default runs/train)", "(default 2000)", "seed default 0"]),
+    ("train", ["(default runs/train)", "(default 2000)", "SEED default 0"]),
 ])
 def test_help_shows_defaults(command, shown):
     parser = build_parser()
