@@ -1,4 +1,4 @@
-"""Episode metrics and their aggregation (DESIGN §7).
+"""Episode metrics and their aggregation (docs/design.md, "Evaluation metrics").
 
 Loop time models a real robot whose 50 Hz control loop waits for inference: each control step lasts
 ``max(DT, compute spent in it)``, where the compute of a step is the policy call made in it (and the

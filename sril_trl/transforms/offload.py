@@ -6,7 +6,7 @@ predictions made so far, executes the ensembled action, and when the past predic
 agree (high *cognitive offloading readiness*) it executes the following steps from the buffer without
 calling the policy and without rendering their observations (paper "skip").
 
-Conventions (``DESIGN.md`` §6):
+Conventions (``docs/design.md``, "Ensembling and cognitive offloading"):
 
 * an inference at step ``s`` adds predictions ``a_s[t]`` for ``t = s .. s+K-1`` (the first is for ``s``);
 * executed action ``A_t = sum_k w_k a_{s_k}[t] / sum_k w_k`` over the predictions covering ``t``,

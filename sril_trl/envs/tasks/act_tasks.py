@@ -2,7 +2,7 @@
 
 Stages equal ACT's contact rules (and gym-aloha's), so success rates compare with published ACT/LeRobot
 figures; object ranges are ACT's. The scripted experts are ACT's waypoints, with the insertion meet
-offsets adapted to MuJoCo >= 3 (DESIGN §2).
+offsets adapted to MuJoCo >= 3 (docs/design.md, "Environments").
 
 Examples:
     >>> import numpy as np
