@@ -11,6 +11,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 
 from sril_trl import keys
+from sril_trl.errors import UserError
 from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.modules import (
     DiffusionPolicy,
@@ -367,8 +368,10 @@ def test_cli_trains_the_preset_and_the_checkpoint_loads(tmp_path):
     act = tmp_path / "act"
     assert main(["train", "--data", str(demos), "--preset", "act", "--steps", "1", "--batch-size", "2", "--chunk-size",
                  "3", "--d-model", "16", "--nheads", "2", "--enc-layers", "1", "--out", str(act), "--no-progress"]) == 0
-    with pytest.raises(SystemExit, match="apply to diffusion policies"):
-        main(["eval", "--run", str(act), "--task", "transfer_cube", "--episodes", "1", "--max-steps", "2",
+    assert main(["eval", "--run", str(act), "--task", "transfer_cube", "--episodes", "1", "--max-steps", "2",
+                 "--sampler", "ddim"]) == 2  # one line on stderr: sril eval: --sampler/... apply to diffusion policies
+    with pytest.raises(UserError, match="apply to diffusion policies"):
+        main(["--debug", "eval", "--run", str(act), "--task", "transfer_cube", "--episodes", "1", "--max-steps", "2",
               "--sampler", "ddim"])
 
 

@@ -356,7 +356,7 @@ def test_cli_downsample(tmp_path):
     assert meta["spam"]["kept"] == stored.shape[0] and meta["spam"]["original"] == 95
     assert [e["episode"] for e in meta["spam"]["episodes"]] == [0, 1]
     assert (tmp_path / "p.png").exists()
-    with pytest.raises(SystemExit, match="must differ"):
+    with pytest.raises(ValueError, match="must differ"):  # `sril` prints it as one line (tests/test_cli_errors.py)
         args.func(parser.parse_args(["downsample", "--data", str(tmp_path / "a"), "--out", str(tmp_path / "a")]))
     with pytest.raises(SystemExit):
         parser.parse_args(["downsample", "--data", "a", "--out", "b", "--weights", "1,x"])
