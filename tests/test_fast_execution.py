@@ -66,7 +66,7 @@ def test_stock_gains_are_bit_identical_to_the_scene():
     ({"arm": -1}, r"gains 'arm' must be a finite number > 0, got -1"),
     ({"damping": -0.1}, r"gains 'damping' must be a finite number >= 0, got -0.1"),
     ({"force": float("nan")}, r"gains 'force' must be a finite number > 0, got nan"),
-    ("stiff", r"unknown gains preset 'stiff'; known presets: \['high', 'stock'\]"),
+    ("stiff", r"unknown gains preset 'stiff'; known presets: \['firm', 'high', 'stock'\]"),
 ])
 def test_bad_gains_are_refused_clearly(gains, message):
     with pytest.raises(ValueError, match=message):

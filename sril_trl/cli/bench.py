@@ -36,7 +36,7 @@ def register(sub) -> None:
     p.add_argument("--downsample", type=_strs, default=["spam"],
                    help="demo accelerations of the SRIL checkpoints: spam, strideN, entropy (default: spam)")
     p.add_argument("--gains", type=_strs, default=["stock"],
-                   help="servo settings, each run by every row: stock, high or arm=A;damping=D... (default: stock)")
+                   help="servo settings, each run by every row: stock, high, firm or arm=A;damping=D... (default: stock)")
     p.add_argument("--sril-gains", type=_strs, default=None,
                    help="servo settings of the SRIL checkpoints (default: all of --gains)")
     p.add_argument("--calibrate", action="store_true",

@@ -81,7 +81,7 @@ def gains_type(text: str):
 def add_gains_argument(parser: argparse.ArgumentParser, default="stock", help_text: str | None = None) -> None:
     parser.add_argument(
         "--gains", type=gains_type, default=default,
-        help=help_text or "servos: stock, high (kp x3, damping 0.01 s, force limits x3) or "
+        help=help_text or "servos: stock, high (kp x3, damping 0.01 s, force limits x3), firm (kp x2) or "
         "arm=A,gripper=G,damping=D,force=F (default: %(default)s)",
     )
 
@@ -105,7 +105,7 @@ def register(subparsers) -> None:
                         help="replay the kept targets in the simulator (on --gains) and train on what it "
                         "observes (drops episodes that no longer succeed)")
     add_gains_argument(parser, default=None,
-                       help_text="servos of the re-simulation (default: the dataset's): stock, high or "
+                       help_text="servos of the re-simulation (default: the dataset's): stock, high, firm or "
                        "arm=A,gripper=G,damping=D,force=F")
     add_spam_arguments(parser)
     parser.set_defaults(func=run)

@@ -35,7 +35,7 @@ def register(sub) -> None:
     p.add_argument("--out", default=None, help="JSON report path")
     from sril_trl.cli.downsample import add_gains_argument
 
-    add_gains_argument(p, default=None, help_text="servos (default: the checkpoint's): stock, high or "
+    add_gains_argument(p, default=None, help_text="servos (default: the checkpoint's): stock, high, firm or "
                        "arm=A,gripper=G,damping=D,force=F")
     p.add_argument("--feedforward", action="store_true",
                    help="execute the chunk's velocities too (velocity feed-forward, control=joint_velocity; "

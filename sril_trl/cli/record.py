@@ -22,7 +22,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    add_gains_argument(p, help_text="servos the joint replays run on: stock, high or arm=A,gripper=G,damping=D,"
+    add_gains_argument(p, help_text="servos the joint replays run on: stock, high, firm or arm=A,gripper=G,damping=D,"
                        "force=F (default: %(default)s)")
     p.add_argument(
         "--spam-out", default=None,

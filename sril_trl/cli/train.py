@@ -74,7 +74,7 @@ def register(subparsers) -> None:
     from sril_trl.cli.downsample import gains_type
 
     p.add_argument("--gains", type=gains_type,
-                   help="servos the policy is meant for, saved with it (default: the dataset's): stock, high "
+                   help="servos the policy is meant for, saved with it (default: the dataset's): stock, high, firm "
                    "or arm=A,gripper=G,damping=D,force=F")
     p.add_argument("--device", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

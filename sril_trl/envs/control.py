@@ -9,11 +9,12 @@ followed (the arms lag the faster targets, see ``benchmarks/spam_replay.py``); a
 :class:`ServoGains` scales kp (and its bias term, so the servo stays a PD around the target), adds a
 damping term ``kv = damping * kp`` (``damping`` in seconds: the servo's velocity time constant) and scales
 the force limits. ``"stock"`` leaves the compiled model untouched (bit-identical to the scene).
-``"high"`` (kp x3, damping 0.01 s, force limits x3) was picked by the replay sweep in the README: the
-scripted demos compressed 3-5x replay with it on all six tasks, while kp x5 oscillates on 5x-compressed
-demos and damping 0.02 s is numerically unstable at the 2 ms physics step. Its peak arm actuator force
-on those replays stays below the stock force limits (see the README's table), so the stiffer servo is
-not a physically silly one.
+``"high"`` (kp x3, damping 0.01 s, force limits x3) was picked by a replay sweep on the two ACT tasks: their
+scripted demos compressed 2-4x replay with it, with peak arm forces of 36-57 N m (below the stock limits),
+while kp x5 oscillates on 5x-compressed demos and damping 0.02 s is numerically unstable at the 2 ms
+physics step. The six-task sweep in the README found its limit: on the restore tasks it presses up to
+~900 N m and fails some 3-4x replays. ``"firm"`` (kp x2, stock damping and force limits) follows every
+replay of that sweep (2-4x compression, all six tasks) without exceeding the stock limits.
 
 Velocity feed-forward (``control="joint_velocity"`` of :class:`~sril_trl.envs.AlohaEnv`): with target
 velocities ``qd*`` the servo becomes ``force = kp (q* - q) + kv (qd* - qd)``, realized exactly (up to the
@@ -46,6 +47,7 @@ __all__ = ["ServoGains", "GAINS_PRESETS", "apply_gains", "parse_gains"]
 GAINS_PRESETS: dict[str, dict[str, float]] = {
     "stock": {"arm": 1.0, "gripper": 1.0, "damping": 0.0, "force": 1.0},
     "high": {"arm": 3.0, "gripper": 3.0, "damping": 0.01, "force": 3.0},
+    "firm": {"arm": 2.0, "gripper": 2.0, "damping": 0.0, "force": 1.0},
 }
 _FIELDS = ("arm", "gripper", "damping", "force")
 
