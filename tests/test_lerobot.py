@@ -242,5 +242,6 @@ def test_cli(tmp_path, capsys):
     assert main(["export-lerobot", str(tmp_path / "d"), "--out", str(tmp_path / "lr2")]) == 0
     assert main(["import-lerobot", str(tmp_path / "lr2"), "--out", str(tmp_path / "d2")]) == 0  # task recorded
     assert (load_episodes(tmp_path / "d2") == load_episodes(tmp_path / "d")).all()
-    with pytest.raises(SystemExit, match="sril import-lerobot: 'a/b' is not a local folder"):
-        main(["import-lerobot", "a/b", "--task", "transfer_cube", "--out", str(tmp_path / "d3")])
+    assert main(["import-lerobot", "a/b", "--task", "transfer_cube", "--out", str(tmp_path / "d3")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("sril import-lerobot: 'a/b' is not a local folder")

@@ -33,11 +33,8 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from sril_trl.data.lerobot import export_lerobot
 
-    try:
-        info = export_lerobot(args.data, args.out, extras=not args.plain, codec=args.codec, crf=args.crf,
-                              overwrite=args.overwrite)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
-        raise SystemExit(f"sril export-lerobot: {err.args[0] if err.args else err}") from None
+    info = export_lerobot(args.data, args.out, extras=not args.plain, codec=args.codec, crf=args.crf,
+                          overwrite=args.overwrite)
     print(f"{args.out}: LeRobotDataset {info['codebase_version']}, {info['total_episodes']} episodes, "
           f"{info['total_frames']} frames at {info['fps']} fps")
     return 0

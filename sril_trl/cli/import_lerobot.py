@@ -35,10 +35,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from sril_trl.data.lerobot import import_lerobot
 
-    try:
-        meta = import_lerobot(args.path, args.out, task=args.task, resample=args.resample, overwrite=args.overwrite)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as err:
-        raise SystemExit(f"sril import-lerobot: {err.args[0] if err.args else err}") from None
+    meta = import_lerobot(args.path, args.out, task=args.task, resample=args.resample, overwrite=args.overwrite)
     derived = ", ".join(meta["derived"]) or "nothing"
     print(f"{args.out}: {meta['episodes']} episodes, {meta['total_steps']} steps of {meta['task']} "
           f"(derived or zero-filled: {derived})")
