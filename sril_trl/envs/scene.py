@@ -20,7 +20,7 @@ from dm_control.mujoco import Physics, wrapper
 __all__ = ["assets_dir", "load_spec", "compile_physics", "WELD_TORQUESCALE"]
 
 #: MuJoCo >= 3 weld behaviour: the mocap welds need torquescale 3.75 (eq_data[:, 10]) for ACT's
-#: scripted demos to succeed (6/20 -> 20/20 on transfer cube, DESIGN §2).
+#: scripted demos to succeed (6/20 -> 20/20 on transfer cube; docs/design.md).
 WELD_TORQUESCALE = 3.75
 
 
