@@ -131,9 +131,10 @@ def test_offload_executes_velocities_with_cor_over_positions():
     for t in (pos, full):
         buf = t._ensure_buffer(1, torch.device("cpu"), torch.float64)
         for c in chunks:
-            buf = t._shift(t._add_chunk(buf, c[None, :, : t.action_dim]), 1)
+            buf = t._state.ensemble.shift(t._state.ensemble.add(buf, c[None, :, : t.action_dim]), 1)
         t._state.buf = buf
-    assert torch.allclose(pos._cor_next(pos._state.buf)[0], full._cor_next(full._state.buf)[0])
+    assert torch.allclose(pos._state.ensemble.cor_next(pos._state.buf)[0],
+                          full._state.ensemble.cor_next(full._state.buf)[0])
     env = TransformedEnv(make_env("transfer_cube", control="joint_velocity", gains="high", max_steps=6), both)
     check_env_specs(env, seed=0)
 

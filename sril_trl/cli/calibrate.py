@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from sril_trl.cli.common import comma_list, positive_int
-from sril_trl.cli.downsample import add_gains_argument
+from sril_trl.cli.common import add_gains_argument
 
 _floats = comma_list(float, "--cots")
 _ints = comma_list(int, "--mcods")

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from sril_trl.envs.control import parse_gains
+
 
 def parse_image_size(text: str) -> tuple[int, int]:
     """``"120x160"`` -> (120, 160) (``argparse.ArgumentTypeError`` otherwise)."""
@@ -67,3 +69,19 @@ def json_object(text: str) -> dict:
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object ({{...}}), got {text!r}")
     return value
+
+
+def gains_type(text: str):
+    """argparse type of ``--gains``: a preset name or ``arm=3,gripper=3,damping=0.01,force=3``."""
+    try:
+        return parse_gains(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_gains_argument(parser: argparse.ArgumentParser, default="stock", help_text: str | None = None) -> None:
+    parser.add_argument(
+        "--gains", type=gains_type, default=default,
+        help=help_text or "servos: stock, high (kp x3, damping 0.01 s, force limits x3), firm (kp x2) or "
+        "arm=A,gripper=G,damping=D,force=F (default: %(default)s)",
+    )

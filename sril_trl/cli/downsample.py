@@ -21,10 +21,10 @@ import argparse
 import logging
 from pathlib import Path
 
-from sril_trl.envs.control import parse_gains
+from sril_trl.cli.common import add_gains_argument
 from sril_trl.transforms.spam import SPAMDownsample
 
-__all__ = ["register", "run", "add_spam_arguments", "spam_from_args", "parse_weights", "add_gains_argument"]
+__all__ = ["register", "run", "add_spam_arguments", "spam_from_args", "parse_weights"]
 
 logger = logging.getLogger(__name__)
 
@@ -67,22 +67,6 @@ def spam_from_args(args: argparse.Namespace, *, prefix: str = "") -> SPAMDownsam
     return SPAMDownsample(
         fd=get("fd"), fm=get("fm"), cutoff_hz=get("cutoff"), order=get("order"),
         weights=get("weights"), mode=get("mode"),
-    )
-
-
-def gains_type(text: str):
-    """argparse type of ``--gains``: a preset name or ``arm=3,gripper=3,damping=0.01,force=3``."""
-    try:
-        return parse_gains(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def add_gains_argument(parser: argparse.ArgumentParser, default="stock", help_text: str | None = None) -> None:
-    parser.add_argument(
-        "--gains", type=gains_type, default=default,
-        help=help_text or "servos: stock, high (kp x3, damping 0.01 s, force limits x3), firm (kp x2) or "
-        "arm=A,gripper=G,damping=D,force=F (default: %(default)s)",
     )
 
 

@@ -2,13 +2,10 @@
 from __future__ import annotations
 
 import json
-import logging
 from pathlib import Path
 
-from sril_trl.cli.common import positive_int
+from sril_trl.cli.common import add_gains_argument, positive_int
 from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
-
-logger = logging.getLogger(__name__)
 
 
 def add_offload_arguments(p) -> None:
@@ -33,8 +30,6 @@ def register(sub) -> None:
     p.add_argument("--max-steps", type=positive_int, default=None, help="episode length (default: the task's)")
     p.add_argument("--video", default=None, help="save the first episode as .mp4 or .gif")
     p.add_argument("--out", default=None, help="JSON report path")
-    from sril_trl.cli.downsample import add_gains_argument
-
     add_gains_argument(p, default=None, help_text="servos (default: the checkpoint's): stock, high, firm or "
                        "arm=A,gripper=G,damping=D,force=F")
     p.add_argument("--feedforward", action="store_true",
@@ -63,16 +58,13 @@ def run(args) -> int:
     from sril_trl.evaluation import evaluate
     from sril_trl.modules import load_policy
 
-    from sril_trl.evaluation.calibrate import load_calibration
+    from sril_trl.evaluation.calibrate import with_calibration
     from sril_trl.evaluation.rollout import policy_gains
 
     policy = apply_sampler_arguments(load_policy(args.run, task=args.task), args)
     kwargs = offload_kwargs(args)
-    if args.variant == "sril" and not args.no_calibration and not {"cot", "mcod"} & set(kwargs):
-        calibrated = load_calibration(args.run, args.task, policy_gains(policy, args.gains))
-        if calibrated:
-            logger.info("using %s's calibration: cot %s, mcod %s", args.run, calibrated["cot"], calibrated["mcod"])
-            kwargs.update(calibrated)
+    if args.variant == "sril" and not args.no_calibration:
+        kwargs = with_calibration(kwargs, args.run, args.task, policy_gains(policy, args.gains))
     report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
                       max_steps=args.max_steps, video=args.video, gains=args.gains,
                       feedforward=args.feedforward, **kwargs)

@@ -5,7 +5,8 @@ import logging
 from pathlib import Path
 
 from sril_trl.cli.common import parse_image_size, positive_int
-from sril_trl.cli.downsample import add_gains_argument, add_spam_arguments, spam_from_args
+from sril_trl.cli.common import add_gains_argument
+from sril_trl.cli.downsample import add_spam_arguments, spam_from_args
 
 logger = logging.getLogger(__name__)
 

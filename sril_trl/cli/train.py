@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from sril_trl.cli.common import add_gains_argument
 from sril_trl.errors import UserError
 from sril_trl.modules import CHECKPOINT_NAME
 
@@ -71,11 +72,8 @@ def register(subparsers) -> None:
     p.add_argument("--log-every", type=int, help="log period in steps (default 20)")
     p.add_argument("--seed", type=int, help="default 0")
     p.add_argument("--task", help="expected task: must be the dataset's, which decides (default: the dataset's)")
-    from sril_trl.cli.downsample import gains_type
-
-    p.add_argument("--gains", type=gains_type,
-                   help="servos the policy is meant for, saved with it (default: the dataset's): stock, high, firm "
-                   "or arm=A,gripper=G,damping=D,force=F")
+    add_gains_argument(p, default=None, help_text="servos the policy is meant for, saved with it (default: the "
+                       "dataset's): stock, high, firm or arm=A,gripper=G,damping=D,force=F")
     p.add_argument("--device", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -119,6 +119,12 @@ def _tag(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9.]+", "-", name)
 
 
+def _sril_tag(method: str, gains: ServoGains) -> str:
+    """The cache/result name part of a SRIL (acceleration, servos); "" for SPAM on stock servos, whose
+    names predate the fast-execution rows."""
+    return "" if method == "spam" and gains.is_stock else f"{method}_{_tag(gains.name)}"
+
+
 def _raw_dataset(cfg: BenchConfig, task: str) -> Path:
     """The raw demos of ``task`` (stock servos; recorded once, then reused)."""
     from sril_trl.data import record_demos
@@ -135,11 +141,8 @@ def _accelerated_dataset(cfg: BenchConfig, task: str, raw: Path, method: str, ga
     """``raw`` accelerated by ``method`` (re-simulated on ``gains`` when ``cfg.resimulate``), made once."""
     from sril_trl.data.accelerate import downsample_dataset, make_accelerator
 
-    if method == "spam" and gains.is_stock:  # the paper's rows keep their historical cache names
-        name = f"{task}_spam_sim" if cfg.resimulate else f"{task}_spam"
-    else:
-        name = f"{task}_{method}_{_tag(gains.name)}" + ("_sim" if cfg.resimulate else "")
-    out = cfg.work / "data" / name
+    tag = _sril_tag(method, gains) or "spam"
+    out = cfg.work / "data" / (f"{task}_{tag}" + ("_sim" if cfg.resimulate else ""))
     if not (out / "meta.json").exists():
         accel = make_accelerator(method, spam=cfg.spam, proxy=proxy)
         plot = cfg.out / f"spam_{task}.png" if method == "spam" and gains.is_stock else None
@@ -175,11 +178,11 @@ def _offload_kwargs(cfg: BenchConfig, task: str, mode: str, run: Path, gains: Se
     if mode != "sril":
         return {}
     explicit = {**cfg.offload, **cfg.task_offload.get(task, {})}
-    if cfg.calibrate and not {"cot", "mcod"} & set(explicit):
-        from sril_trl.evaluation.calibrate import load_calibration
+    if not cfg.calibrate:
+        return explicit
+    from sril_trl.evaluation.calibrate import with_calibration
 
-        explicit = {**(load_calibration(run, task, gains) or {}), **explicit}
-    return explicit
+    return with_calibration(explicit, run, task, gains)
 
 
 def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> None:
@@ -192,8 +195,7 @@ def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> Non
 
 
 def _parse_gains(values) -> list[ServoGains]:
-    return [g if isinstance(g, ServoGains) else parse_gains(g) if isinstance(g, str) else ServoGains.resolve(g)
-            for g in values]
+    return [parse_gains(g) if isinstance(g, str) else ServoGains.resolve(g) for g in values]
 
 
 def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
@@ -232,7 +234,7 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
     from sril_trl.evaluation import evaluate
     from sril_trl.modules import load_policy
 
-    preset, mode = ROWS[variant]
+    mode = ROWS[variant][1]
     if result_file.exists():
         return json.loads(result_file.read_text())
     policy = load_policy(run, task=task)
@@ -280,13 +282,12 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                     proxy = _checkpoint(cfg, task, "act", cfg.train_seeds[0], raw)
                 for gains in sril_gains:
                     data = _accelerated_dataset(cfg, task, raw, method, gains, proxy)
-                    legacy = method == "spam" and gains.is_stock
-                    tag = "" if legacy else f"{method}_{_tag(gains.name)}"
+                    tag = _sril_tag(method, gains)
                     run = _checkpoint(cfg, task, "sril", seed, data, tag=tag)
                     if cfg.calibrate and "sril" in srils:
                         _calibrate(cfg, task, run, gains)
                     for variant in srils:
-                        name = f"{variant}_s{seed}.json" if legacy else f"{variant}_{tag}_s{seed}.json"
+                        name = f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json"
                         report = _evaluate_row(cfg, task, variant, seed, run, gains, cfg.out / "evals" / task / name)
                         rows.append(_row(task, variant, seed, method, gains, report))
     summary = {

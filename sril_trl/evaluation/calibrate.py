@@ -30,7 +30,8 @@ from typing import Sequence
 from sril_trl.data.demos import atomic_write_json
 from sril_trl.evaluation.rollout import evaluate, policy_gains
 
-__all__ = ["VALIDATION_SEED", "DEFAULT_COTS", "CALIBRATION_FILE", "choose", "calibrate", "load_calibration"]
+__all__ = ["VALIDATION_SEED", "DEFAULT_COTS", "CALIBRATION_FILE", "choose", "calibrate", "load_calibration",
+           "with_calibration"]
 
 logger = logging.getLogger(__name__)
 
@@ -126,3 +127,14 @@ def load_calibration(run: str | Path, task: str, gains=None) -> dict | None:
                     saved.get("gains"), task)
         return None
     return {"cot": saved["cot"], "mcod": saved["mcod"]}
+
+
+def with_calibration(offload: dict, run: str | Path, task: str, gains=None) -> dict:
+    """``offload`` (SRILOffload kwargs) completed by ``RUN/calibration.json``'s COT and MCOD, unless it already
+    sets either of them (an explicit setting wins) or no calibration for ``task`` and these servos exists."""
+    if {"cot", "mcod"} & set(offload):
+        return dict(offload)
+    calibrated = load_calibration(run, task, gains)
+    if calibrated:
+        logger.info("using %s's calibration: cot %s, mcod %s", run, calibrated["cot"], calibrated["mcod"])
+    return {**(calibrated or {}), **offload}

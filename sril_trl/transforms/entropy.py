@@ -188,7 +188,7 @@ class EntropyDownsample(EpisodeDownsample):
         self._cache = {}
         for ep in episodes:
             steps = data[ep.start : ep.start + ep.length]
-            self._cache[(ep.episode, _fingerprint(steps, self.action_key))] = self._episode_entropy(data, ep)
+            self._cache[(ep.episode, _fingerprint(steps, self.action_key))] = self._smooth(self._raw_entropy(steps))
         everything = np.concatenate(list(self._cache.values()))
         self.threshold = float(np.quantile(everything, self.quantile))
         logger.info("entropy fitted on %d episodes: threshold %.3f (quantile %.2f)",

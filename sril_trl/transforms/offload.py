@@ -425,15 +425,6 @@ class SRILOffload(Transform):
 
         return {"sub_step": step, "direct": True}
 
-    def _add_chunk(self, buf: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return self._state.ensemble.add(buf, x)
-
-    def _cor_next(self, buf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._state.ensemble.cor_next(buf)
-
-    def _shift(self, buf: torch.Tensor, executed: int | torch.Tensor) -> torch.Tensor:
-        return self._state.ensemble.shift(buf, executed)
-
     # ------------------------------------------------------------------ env hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         info = self._info()
@@ -504,18 +495,19 @@ class SRILOffload(Transform):
         x = (chunk if C == A else chunk[..., :A]).reshape(n, K, A)
         if x.dtype != buf.dtype:
             x = x.to(buf.dtype)
-        new = self._add_chunk(buf, x)
+        ensemble = self._state.ensemble
+        new = ensemble.add(buf, x)
         if outer is not None:
             new = torch.where(outer.view(n, 1, 1), new, buf)
         self._state.buf = new
 
-        cor, count = self._cor_next(new)
+        cor, count = ensemble.cor_next(new)
         if outer is not None:  # an env the caller does not step may have no prediction: 0 / 0
             cor = cor.nan_to_num_(0.0)
         if self.mode == "act_te":
-            n_max, n_plan = 1, self._state.ensemble.one_step
+            n_max, n_plan = 1, ensemble.one_step
         elif self.mode == "act_chunk":
-            n_max, n_plan = K, self._state.ensemble.one_step * K
+            n_max, n_plan = K, ensemble.one_step * K
         else:
             offload = (cor > self.cot) & (count[:, 0] >= self.mced)
             if outer is not None:
@@ -523,10 +515,10 @@ class SRILOffload(Transform):
             if bool(offload.any()):
                 n_max, n_plan = 1 + self._offload_len, 1 + offload.long() * self._offload_len
             else:
-                n_max, n_plan = 1, self._state.ensemble.one_step
+                n_max, n_plan = 1, ensemble.one_step
         if outer is not None:
             n_plan = n_plan * outer
-        actions = self._state.ensemble.mean(new, n_max)
+        actions = ensemble.mean(new, n_max)
         if actions.dtype != info["action_dtype"]:
             actions = actions.to(info["action_dtype"])
         self._state.plan = _Plan(actions, n_plan, n_max, cor, outer)
@@ -554,7 +546,7 @@ class SRILOffload(Transform):
             )
         if info["skip_key"] is not None:
             current.pop(info["skip_key"], None)  # an env echoing its input: not an outer-env key
-        self._state.buf = self._shift(self._state.buf, shift)
+        self._state.buf = self._state.ensemble.shift(self._state.buf, shift)
         cor = plan.cor if plan.outer is None else plan.cor * plan.outer
         shape = info["diag_shape"]
         self._write_diagnostics(

@@ -292,11 +292,6 @@ class SPAMDownsample(EpisodeDownsample):
         x, dims = self._signals(episode_td)
         return self._episode_profile(x, dims, ep).clone()
 
-    def indices(self, episode_td: TensorDictBase) -> torch.Tensor:
-        """Kept step indices (LongTensor) of one episode ``[T]``."""
-        stride = self.profile(episode_td)["stride"].numpy()
-        return torch.as_tensor(kept_indices_from_stride(stride))
-
     def kept_indices(self, data: TensorDictBase, episodes) -> list[np.ndarray]:
         """Eq. 6 on each episode's stride profile (the dataset profile, or the episode's own)."""
         x, dims = self._signals(data)
