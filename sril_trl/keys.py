@@ -36,6 +36,7 @@ __all__ = [
     "SKIP_RENDER",
     "RENDERED",
     "EPISODE",
+    "POLICY_TIME",
     "image_key",
     "ARM_DOF",
     "ACTION_DIM",
@@ -64,6 +65,8 @@ SKIP_RENDER = "skip_render"
 RENDERED = "rendered"
 #: int64 episode index of a recorded step (TED layout)
 EPISODE = "episode"
+#: float [1]: wall time (s) of the policy call that wrote this step's chunk (evaluation's TimedPolicy)
+POLICY_TIME = ("timing", "policy_s")
 
 ARM_DOF = 7
 ACTION_DIM = 14

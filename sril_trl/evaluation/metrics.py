@@ -5,10 +5,20 @@ Loop time models a real robot whose 50 Hz control loop waits for inference: each
 transform's own work); offloaded steps call nothing and last ``DT``. Simulator physics and rendering
 are not counted: on a robot they are the world and the camera.
 
+With an inference delay (``SRILOffload(delay=d)``, :mod:`sril_trl.transforms.latency`) the simulation
+already runs the world on during the call: a sync call holds the last command for ``d`` control steps,
+an async call executes ``d`` buffered steps, and those steps are in ``steps``. The compute is then not
+added a second time: a call may take ``d + 1`` control periods (its chunk drives step ``T+d``), and only
+the compute beyond that stalls the loop. An outer step lasts ``max(DT, compute - d DT) + (steps - 1) DT``,
+so loop time equals robot time when ``d`` covers the compute (always with ``delay="measured"``) and
+exceeds it when a fixed ``d`` is shorter than the real call. ``d = 0`` is the formula above.
+
 Examples:
     >>> from sril_trl.evaluation.metrics import loop_time, wilson_interval
     >>> loop_time([0.05, 0.01], [1, 3], dt=0.02)  # a 50 ms call, then a 10 ms call + 2 offloaded steps
     0.11
+    >>> loop_time([0.05, 0.07], [3, 2], dt=0.02, delays=[2, 1])  # d=2 allows 60 ms; d=1 allows 40: +30 ms
+    0.13
     >>> [round(x, 3) for x in wilson_interval(45, 50)]
     [0.786, 0.957]
 """
@@ -25,14 +35,21 @@ from sril_trl.keys import DT
 __all__ = ["EpisodeResult", "loop_time", "wilson_interval", "aggregate"]
 
 
-def loop_time(compute_s: Sequence[float], steps: Sequence[int], dt: float = DT) -> float:
-    """Robot time of an episode whose outer step ``i`` spent ``compute_s[i]`` and ran ``steps[i]`` steps."""
+def loop_time(compute_s: Sequence[float], steps: Sequence[int], dt: float = DT,
+              delays: Sequence[int] | None = None) -> float:
+    """Robot time of an episode whose outer step ``i`` spent ``compute_s[i]`` and ran ``steps[i]`` steps
+    (``delays[i]``: its call's delay ``d``, whose waiting is inside ``steps[i]``; see the module docstring)."""
     compute = np.asarray(compute_s, dtype=float)
     steps = np.asarray(steps, dtype=float)
     if compute.shape != steps.shape:
         raise ValueError(f"compute_s and steps must have the same length, got {compute.shape} and {steps.shape}")
     if (steps < 1).any():
         raise ValueError("every outer step executes at least one control step")
+    if delays is not None:
+        delays = np.asarray(delays, dtype=float)
+        if delays.shape != steps.shape:
+            raise ValueError(f"delays and steps must have the same length, got {delays.shape} and {steps.shape}")
+        compute = compute - delays * dt
     return round(float(np.sum(np.maximum(dt, compute) + (steps - 1) * dt)), 12)
 
 
@@ -105,4 +122,17 @@ def aggregate(results: Sequence[EpisodeResult], columns: Sequence[tuple[str, int
         "rendered_frames_mean": _mean([r.rendered_frames for r in wins]),
         "faults": sum(r.fault for r in results),
         "errors": sum(r.error is not None for r in results),
+        **_latency_summary(results, wins),
+    }
+
+
+def _latency_summary(results: Sequence[EpisodeResult], wins: Sequence[EpisodeResult]) -> dict:
+    """A delayed evaluation's mean delay per call (all episodes) and held steps (successes); {} otherwise."""
+    timed = [r for r in results if "delay_steps" in r.extra]
+    if not timed:
+        return {}
+    calls = sum(r.policy_calls for r in timed)
+    return {
+        "delay_mean": sum(r.extra["delay_steps"] for r in timed) / calls if calls else None,
+        "held_steps_mean": _mean([r.extra["held_steps"] for r in wins if "held_steps" in r.extra]),
     }

@@ -25,6 +25,7 @@ from sril_trl import keys
 from sril_trl.errors import UserError
 from sril_trl.envs import ServoGains, get_task, make_env
 from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
+from sril_trl.transforms.latency import MEASURED
 from sril_trl.transforms.offload import SRILOffload, episode_totals
 
 __all__ = ["VARIANTS", "TimedPolicy", "policy_gains", "make_eval_env", "run_episode", "evaluate",
@@ -38,23 +39,26 @@ logger = logging.getLogger(__name__)
 
 #: execution mode of SRILOffload for each evaluation variant
 VARIANTS = {"act_chunk": "act_chunk", "act_te": "act_te", "sril": "sril"}
-POLICY_TIME_KEY = ("timing", "policy_s")
+POLICY_TIME_KEY = keys.POLICY_TIME
 
 
 class TimedPolicy(TensorDictModuleBase):
-    """Runs ``policy`` without gradients and writes its wall time (s) to ``("timing", "policy_s")``."""
+    """Runs ``policy`` without gradients and writes its wall time (s) to ``("timing", "policy_s")``
+    (what ``SRILOffload(delay="measured")`` reads). ``clock``: the time source in seconds, called before
+    and after each call (default ``time.perf_counter``; tests pass a fake one)."""
 
-    def __init__(self, policy):
+    def __init__(self, policy, clock=time.perf_counter):
         super().__init__()
         self.policy = policy
+        self.clock = clock
         self.in_keys = list(policy.in_keys)
         self.out_keys = list(policy.out_keys) + [POLICY_TIME_KEY]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        start = time.perf_counter()
+        start = self.clock()
         with torch.no_grad():
             out = self.policy(tensordict)
-        out.set(POLICY_TIME_KEY, torch.full((*out.batch_size, 1), time.perf_counter() - start))
+        out.set(POLICY_TIME_KEY, torch.full((*out.batch_size, 1), float(self.clock() - start)))
         return out
 
 
@@ -108,6 +112,9 @@ def run_episode(env: TransformedEnv, policy: TimedPolicy, seed: int) -> tuple[Ep
     steps = rollout["next", "sril", "steps"].reshape(-1)
     compute = rollout.get(POLICY_TIME_KEY).reshape(-1)
     cor = rollout["next", "sril", "cor"].reshape(-1)
+    delays = rollout.get(("next", "sril", "delay"), None)  # a delayed SRILOffload (delay != 0)
+    delays = None if delays is None else delays.reshape(-1).tolist()
+    extra = {k: totals[k] for k in ("held_steps", "delay_steps") if k in totals}
     result = EpisodeResult(
         seed=seed,
         success=bool(rollout["next", keys.SUCCESS].any()),
@@ -117,9 +124,10 @@ def run_episode(env: TransformedEnv, policy: TimedPolicy, seed: int) -> tuple[Ep
         offloaded_steps=totals["offloaded_steps"],
         rendered_frames=totals["rendered_frames"] + int(env.base_env.cameras != ()),
         wall_s=wall,
-        loop_time_s=loop_time(compute.tolist(), steps.tolist()),
+        loop_time_s=loop_time(compute.tolist(), steps.tolist(), delays=delays),
         fault=bool(rollout["next", "fault"].any()),
         cor_mean=float(cor.mean()),
+        extra=extra,
     )
     return result, rollout
 
@@ -174,6 +182,9 @@ def evaluate(
                         video_size=(240, 320) if video else None, gains=gains, feedforward=feedforward,
                         **offload_kwargs)
     timed = TimedPolicy(policy.eval())
+    if offload_kwargs.get("delay") == MEASURED:
+        # the first forward pass pays one-off costs (allocation, lazy init) that a robot pays before it starts
+        timed(env.reset())
     results = []
     bar = tqdm(range(episodes), desc=f"eval {task} {variant}", disable=not progress)
     for i in bar:

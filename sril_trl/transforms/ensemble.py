@@ -82,10 +82,17 @@ class ChunkEnsemble:
         self.one_step = torch.ones(n_envs, dtype=torch.int64, device=device)
         return buf
 
-    def add(self, buf: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """The buffer after adding the newest prediction ``x`` [N, K, A] (one fused update)."""
+    def add(self, buf: torch.Tensor, x: torch.Tensor, drop: int | torch.Tensor | None = None) -> torch.Tensor:
+        """The buffer after adding the newest prediction ``x`` [N, K, A] (one fused update).
+
+        ``drop``: the chunk's first ``drop`` predictions (an int, or [N]) are dropped and the rest joins at
+        buffer index 0 (a chunk that arrives ``drop`` steps late; ``buf`` must already be advanced to that
+        step); ``None`` adds the whole chunk.
+        """
         ones = self.ones
         update = torch.cat([x, ones, ones, x, x * x], -1)
+        if drop is not None:
+            update = self.shift(update, drop)
         if self.open_loop:  # the newest chunk alone (the previous one is used up)
             return update
         return torch.addcmul(update, buf, self.decay)
@@ -107,6 +114,28 @@ class ChunkEnsemble:
         var_c2 = torch.addcmul(s2 * count, s1, s1, value=-1).clamp_min_(0)
         cor = torch.exp(torch.mv(var_c2.sqrt_() / count, self.neg_weights))
         return cor, count
+
+    def covered_mean(self, buf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The ensembled actions of every buffered step [N, K, A] (0 where no prediction covers the step)
+        and which steps are covered [N, K] (bool)."""
+        W = buf[:, :, self.W]
+        covered = W > 0
+        return buf[:, :, self.S] / torch.where(covered, W, 1.0), covered.squeeze(-1)
+
+    def cor_at(self, buf: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """COR [N] and number of covering predictions [N] of buffer step ``index`` [N] (int64) of each env;
+        a step no prediction covers (or ``index >= K``) has COR 0 and count 0."""
+        n, K, F = buf.shape
+        inside = index < K
+        row = buf.gather(1, index.clamp_max(K - 1).view(n, 1, 1).expand(n, 1, F)).squeeze(1)
+        count, s1, s2 = row[:, self.stats].split([1, self.action_dim, self.action_dim], -1)
+        if self.cor_dims != self.action_dim:
+            s1, s2 = s1[:, : self.cor_dims], s2[:, : self.cor_dims]
+        count = count.squeeze(-1) * inside
+        safe = count.clamp_min(1).unsqueeze(-1)
+        var_c2 = torch.addcmul(s2 * safe, s1, s1, value=-1).clamp_min_(0)
+        cor = torch.exp(torch.mv(var_c2.sqrt_() / safe, self.neg_weights))
+        return torch.where(count > 0, cor, 0.0), count
 
     def shift(self, buf: torch.Tensor, executed: int | torch.Tensor) -> torch.Tensor:
         """Advance every env's buffer by the number of steps it executed (an int, or [N])."""

@@ -14,8 +14,13 @@ Conventions (``docs/design.md``, "Ensembling and cognitive offloading"):
 * dispersion ``D_t = mean_j std_k(a_{s_k}[t, j]) / sigma_j`` (population std over the covering
   predictions, ``sigma_j`` the training-set std of action dim ``j``) and ``COR_t = exp(-D_t)`` (eq. 14);
 * after the inference at step ``T``: offload when ``COR_{T+1} > cot`` and at least ``mced`` predictions
-  cover ``T+1`` (eq. 15); offloading executes ``d = min(mcod, K-1)`` more steps (``K-1`` = the steps the
+  cover ``T+1`` (eq. 15); offloading executes ``min(mcod, K-1)`` more steps (``K-1`` = the steps the
   newest chunk still covers) in the same outer step.
+
+Inference latency (``delay``, ``execution``): the timeline of a chunk that arrives ``d`` control steps
+after its observation, executed ``"sync"`` (the robot holds while the policy computes) or ``"async"`` (it
+keeps executing the chunks it has), is in :mod:`sril_trl.transforms.latency`. The sub-steps run in
+:mod:`sril_trl.transforms.substeps`, the diagnostics are in :mod:`sril_trl.transforms.diagnostics`.
 
 Examples:
     >>> from tensordict.nn import TensorDictModule
@@ -42,7 +47,7 @@ import warnings
 from typing import NamedTuple, Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
@@ -51,17 +56,27 @@ from sril_trl.keys import (
     ACTION_CHUNK_KEY,
     ACTION_DIM,
     ACTION_KEY,
+    DT,
+    LAST_ACTION,
+    POLICY_TIME,
     RENDERED,
     SKIP_RENDER,
     STAGE,
     SUCCESS,
 )
+from sril_trl.transforms.diagnostics import DIAG_KEY, diagnostics_spec, episode_totals, write_diagnostics
 from sril_trl.transforms.ensemble import ChunkEnsemble
+from sril_trl.transforms.latency import (
+    MEASURED,
+    DelayedStep,
+    check_delay,
+    check_execution,
+    measured_delay,
+    plan_delayed_step,
+)
+from sril_trl.transforms.substeps import flat, leaf, run_sub_steps, sub_step_fn
 
 __all__ = ["SRILOffload", "episode_totals", "DIAG_KEY"]
-
-#: root of the per-outer-step diagnostics written by :class:`SRILOffload`
-DIAG_KEY = "sril"
 
 _MODES = ("sril", "act_te", "act_chunk")
 
@@ -74,6 +89,7 @@ class _Plan(NamedTuple):
     n_max: int
     cor: torch.Tensor  # [N] COR of the next step, seen by the decision
     outer: torch.Tensor | None  # [N] bool caller "_step" mask, None = all envs step
+    delayed: DelayedStep | None = None  # the delayed timeline (delay != 0), None = the undelayed loop
 
 
 class _State:
@@ -159,13 +175,27 @@ class SRILOffload(Transform):
         any_keys (sequence of NestedKey): outputs aggregated by logical or (default ``success``).
             Reward keys are summed (as ``FrameSkipTransform``); every other output is the last
             executed step's.
+        delay (int or str): inference latency ``d`` in control steps: the chunk computed on the
+            observation of step ``T`` joins the ensemble at ``T+d`` (its predictions for earlier steps
+            dropped). An int >= 0, or ``"measured"``: per call and env ``d = ceil(compute / dt) - 1`` from
+            the policy's wall time at ``timing_key``. Default 0, the undelayed loop. Timeline:
+            :mod:`sril_trl.transforms.latency`.
+        execution (str): what the robot does during the ``d`` steps: ``"sync"`` holds the last command
+            (the loop blocks), ``"async"`` keeps executing the chunks it already has. Default ``"sync"``.
+        dt (float): the control period (s) for ``delay="measured"``. Default 0.02.
+        timing_key (NestedKey): the policy call's wall time (s), ``delay="measured"``. Default
+            ``("timing", "policy_s")`` (written by the evaluation's ``TimedPolicy``).
+        hold_key (NestedKey): the last command, read from the outer step's input to hold it (``delay !=
+            0``). Default ``("observation", "last_action")``.
 
     Diagnostics written into ``"next"`` at each outer step (declared in the observation spec):
     ``("sril", "cor")`` float [1] the ``COR_{T+1}`` the decision compared with ``cot`` (0 when no
     prediction covers ``T+1``, i.e. ``K = 1``), ``("sril", "steps")`` int64 [1] control steps executed,
     ``("sril", "offloaded")`` int64 [1] steps executed without a policy call (``steps - 1``),
-    ``("sril", "rendered")`` int64 [1] frames the base env rendered during the outer step. See
-    :func:`episode_totals`.
+    ``("sril", "rendered")`` int64 [1] frames the base env rendered during the outer step; with
+    ``delay != 0`` also ``("sril", "delay")`` int64 [1] the call's ``d`` and ``("sril", "held")`` int64
+    [1] the steps that held the last command (``offloaded`` then counts the steps past the call's own:
+    ``d + 1`` in sync, ``max(d, 1)`` in async). See :func:`episode_totals`.
 
     An episode that ends inside an offload stops there. Sub-steps are planned at inference time, so
     if it ends early its terminal observation had ``skip_render=True`` (stale images; a terminal
@@ -175,7 +205,9 @@ class SRILOffload(Transform):
         >>> t = SRILOffload(chunk_size=10, mode="sril", mcod=4)
         >>> t.config  # doctest: +NORMALIZE_WHITESPACE
         {'mode': 'sril', 'chunk_size': 10, 'action_dim': 14, 'chunk_dim': 14, 'cor_dims': 14,
-         'm': -0.01, 'cot': 0.9, 'mced': 5, 'mcod': 4}
+         'm': -0.01, 'cot': 0.9, 'mced': 5, 'mcod': 4, 'delay': 0, 'execution': 'sync'}
+        >>> SRILOffload(chunk_size=10, mode="act_te", delay=2, execution="async").config["delay"]
+        2
         >>> SRILOffload(chunk_size=10, mode="act_te").m
         -0.01
         >>> SRILOffload(chunk_size=10, cot=0.0)
@@ -203,6 +235,11 @@ class SRILOffload(Transform):
         rendered_key: NestedKey = RENDERED,
         max_keys: Sequence[NestedKey] = (STAGE,),
         any_keys: Sequence[NestedKey] = (SUCCESS,),
+        delay: int | str = 0,
+        execution: str = "sync",
+        dt: float = DT,
+        timing_key: NestedKey = POLICY_TIME,
+        hold_key: NestedKey = LAST_ACTION,
     ):
         super().__init__(in_keys_inv=[action_key], out_keys_inv=[chunk_key])
         if mode not in _MODES:
@@ -257,6 +294,13 @@ class SRILOffload(Transform):
         self.max_keys = tuple(max_keys)
         self.any_keys = tuple(any_keys)
         self._offload_len = min(self.mcod, K - 1)
+        self.delay = check_delay(delay)
+        self.execution = check_execution(execution)
+        self.dt = _check_float("dt", dt)
+        if self.dt <= 0:
+            raise ValueError(f"SRILOffload: dt must be > 0, got {dt!r}")
+        self.timing_key = timing_key
+        self.hold_key = hold_key
         # the online ensemble (sril_trl.transforms.ensemble): S | W | c | s1 | s2 per env and future step
         self._state = _State(ChunkEnsemble(K, A, self.m, cor_dims=n_cor, open_loop=mode == "act_chunk"))
         self._env_info: dict | None = None
@@ -308,6 +352,8 @@ class SRILOffload(Transform):
             "cot": self.cot,
             "mced": self.mced,
             "mcod": self.mcod,
+            "delay": self.delay,
+            "execution": self.execution,
         }
 
     def __repr__(self) -> str:
@@ -363,17 +409,8 @@ class SRILOffload(Transform):
         return state_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        batch = observation_spec.shape
-        device = observation_spec.device
-        shape = (*batch, 1)
-        observation_spec[DIAG_KEY] = Composite(
-            cor=Unbounded(shape=shape, dtype=torch.float32, device=device),
-            steps=Unbounded(shape=shape, dtype=torch.int64, device=device),
-            offloaded=Unbounded(shape=shape, dtype=torch.int64, device=device),
-            rendered=Unbounded(shape=shape, dtype=torch.int64, device=device),
-            shape=batch,
-            device=device,
-        )
+        observation_spec[DIAG_KEY] = diagnostics_spec(observation_spec.shape, observation_spec.device,
+                                                      delayed=self.delay != 0)
         return observation_spec
 
     # ------------------------------------------------------------------ buffers
@@ -395,7 +432,7 @@ class SRILOffload(Transform):
                 "action_dtype": parent.full_action_spec[self.action_key].dtype,
                 "reward_keys": list(parent.reward_keys),
                 # "done" leaves are terminated | truncated (TorchRL completes them): enough to stop on
-                "done_keys": [k for k in parent.done_keys if _leaf(k) == "done"] or list(parent.done_keys),
+                "done_keys": [k for k in parent.done_keys if leaf(k) == "done"] or list(parent.done_keys),
                 "reset_keys": list(parent.reset_keys),
                 "skip_key": skip_key,
                 "state_keys": [k for k in parent.full_state_spec.keys(True, True) if k != skip_key],
@@ -404,26 +441,9 @@ class SRILOffload(Transform):
                     torch.zeros(skip_shape, dtype=torch.bool, device=parent.device) if skip_key else None
                 ),
                 "diag_shape": (*parent.batch_size, 1),
-                **self._sub_step_fn(parent),
+                **sub_step_fn(parent),
             }
         return info
-
-    @staticmethod
-    def _sub_step_fn(parent) -> dict:
-        """How to run an offloaded sub-step: ``parent._step``, or straight to the base env's ``_step``
-        when no transform precedes this one (same result without the ``TransformedEnv`` layer's
-        clone and bookkeeping per sub-step; "_step" masks go to the batch-locked base env as
-        ``TransformedEnv._step`` would pass them).
-        """
-        transforms = getattr(parent, "transform", None)
-        if transforms is None or len(getattr(transforms, "transforms", ())) or not parent.batch_locked:
-            return {"sub_step": parent._step, "direct": False}
-        base, done_spec = parent.base_env, parent.base_env.full_done_spec
-
-        def step(tensordict):
-            return base._complete_done(done_spec, base._step(tensordict))
-
-        return {"sub_step": step, "direct": True}
 
     # ------------------------------------------------------------------ env hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -447,7 +467,8 @@ class SRILOffload(Transform):
         if info["skip_key"] is not None:
             tensordict_reset.pop(info["skip_key"], None)
         zeros = torch.zeros(info["diag_shape"], dtype=torch.int64, device=tensordict_reset.device)
-        self._write_diagnostics(tensordict_reset, info, zeros.float(), zeros, zeros, zeros)
+        delayed = (zeros, zeros) if self.delay != 0 else ()
+        write_diagnostics(tensordict_reset, info["batch"], zeros.float(), zeros, zeros, zeros, *delayed)
         return tensordict_reset
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -496,6 +517,8 @@ class SRILOffload(Transform):
         if x.dtype != buf.dtype:
             x = x.to(buf.dtype)
         ensemble = self._state.ensemble
+        if self.delay != 0:
+            return self._inv_call_delayed(tensordict, info, buf, x, outer)
         new = ensemble.add(buf, x)
         if outer is not None:
             new = torch.where(outer.view(n, 1, 1), new, buf)
@@ -521,13 +544,44 @@ class SRILOffload(Transform):
         actions = ensemble.mean(new, n_max)
         if actions.dtype != info["action_dtype"]:
             actions = actions.to(info["action_dtype"])
-        self._state.plan = _Plan(actions, n_plan, n_max, cor, outer)
+        return self._start(tensordict, info, _Plan(actions, n_plan, n_max, cor, outer))
 
-        tensordict.set(self.action_key, actions[:, 0].reshape(*batch, A))
+    def _start(self, tensordict: TensorDictBase, info: dict, plan: _Plan) -> TensorDictBase:
+        """Keep the plan for ``_step`` and set the first step's action (and skip flag) for the base env."""
+        self._state.plan = plan
+        tensordict.set(self.action_key, plan.actions[:, 0].reshape(*info["batch"], self.action_dim))
         if info["skip_key"] is not None:
-            skip = info["no_skip"] if n_max == 1 else (n_plan > 1).reshape(info["skip_shape"])
+            skip = info["no_skip"] if plan.n_max == 1 else (plan.n_plan > 1).reshape(info["skip_shape"])
             tensordict.set(info["skip_key"], skip)
         return tensordict
+
+    def _inv_call_delayed(self, tensordict, info, buf, x, outer) -> TensorDictBase:
+        """The plan of a call whose chunk arrives ``d`` steps late (:func:`~sril_trl.transforms.latency.plan_delayed_step`)."""
+        n = info["n_envs"]
+        if self.delay == MEASURED:
+            compute = tensordict.get(self.timing_key, None)
+            if compute is None:
+                raise KeyError(
+                    f"SRILOffload: delay='measured' reads the policy call's wall time (s) from "
+                    f"{self.timing_key!r}, which the tensordict lacks (time the policy, e.g. with "
+                    "sril_trl.evaluation.rollout.TimedPolicy)"
+                )
+            delay = measured_delay(compute.reshape(n, -1)[:, 0], self.dt).to(buf.device)
+        else:
+            delay = torch.full((n,), self.delay, dtype=torch.int64, device=buf.device)
+        last = tensordict.get(self.hold_key, None)
+        if last is None:
+            raise KeyError(
+                f"SRILOffload: delay={self.delay!r} holds the last command, read from {self.hold_key!r}, "
+                f"which the tensordict lacks (pass hold_key=)"
+            )
+        step = plan_delayed_step(
+            self._state.ensemble, buf, x, delay, last.reshape(n, -1).to(buf.device), mode=self.mode,
+            execution=self.execution, cot=self.cot, mced=self.mced, mcod=self.mcod, outer=outer,
+        )
+        self._state.buf = step.buffer
+        actions = step.actions.to(info["action_dtype"])
+        return self._start(tensordict, info, _Plan(actions, step.n_plan, step.n_max, step.cor, outer, step))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         plan = self._state.plan
@@ -538,125 +592,30 @@ class SRILOffload(Transform):
         n = info["n_envs"]
         executed = plan.n_plan.clamp_max(1)  # the base env already ran the first step (0: not stepped)
         rendered = next_tensordict.get(self.rendered_key, None)
-        rendered = torch.zeros_like(executed) if rendered is None else _flat(rendered, n).long() * executed
+        rendered = torch.zeros_like(executed) if rendered is None else flat(rendered, n).long() * executed
         current, shift = next_tensordict, 1 if plan.outer is None else executed
         if plan.n_max > 1:
-            current, executed, rendered, shift = self._offload(
-                tensordict, current, plan, info, executed, rendered
+            current, executed, rendered, shift = run_sub_steps(
+                self, tensordict, current, plan, info, executed, rendered
             )
         if info["skip_key"] is not None:
             current.pop(info["skip_key"], None)  # an env echoing its input: not an outer-env key
-        self._state.buf = self._state.ensemble.shift(self._state.buf, shift)
         cor = plan.cor if plan.outer is None else plan.cor * plan.outer
         shape = info["diag_shape"]
-        self._write_diagnostics(
-            current,
-            info,
-            cor.to(torch.float32).reshape(shape),
-            executed.reshape(shape),
-            (executed - 1).clamp_min_(0).reshape(shape),
-            rendered.reshape(shape),
-        )
+        delayed = plan.delayed
+        if delayed is None:
+            offloaded, extra = (executed - 1).clamp_min_(0), ()
+        else:
+            # the buffer starts at the join (T + d): it moves by the steps executed after it
+            shift = (executed - delayed.delay).clamp_min_(0)
+            offloaded = (executed - delayed.mandatory).clamp_min_(0)
+            ran = torch.arange(plan.n_max, device=executed.device) < executed.unsqueeze(-1)
+            held = (delayed.held & ran).sum(-1)
+            extra = ((delayed.delay * (executed > 0)).reshape(shape), held.reshape(shape))
+        self._state.buf = self._state.ensemble.shift(self._state.buf, shift)
+        write_diagnostics(current, info["batch"], cor.to(torch.float32).reshape(shape), executed.reshape(shape),
+                          offloaded.reshape(shape), rendered.reshape(shape), *extra)
         return current
-
-    def _offload(self, tensordict, current, plan: _Plan, info, executed, rendered):
-        """Run the planned sub-steps 1 .. n_plan-1 of each env (until its episode ends).
-
-        Returns the output after each env's last step (reward summed, ``max_keys``/``any_keys``
-        aggregated), executed and rendered step counts [N], and the buffer shift (an int when every
-        env executed the same number of steps).
-        """
-        batch, n, skip_key = info["batch"], info["n_envs"], info["skip_key"]
-        device = executed.device
-        reward_keys, done_keys = info["reward_keys"], info["done_keys"]
-        done = _flat_done(current, done_keys, n, device)
-        totals = {key: current.get(key) for key in reward_keys}
-        maxima = {k: v for k in self.max_keys if (v := current.get(k, None)) is not None}
-        anys = {k: v for k in self.any_keys if (v := current.get(k, None)) is not None}
-        planned = plan.n_plan.unsqueeze(-1) > torch.arange(plan.n_max + 1, device=device)  # [N, n_max+1]
-        # a sub-step's input: the env's state inputs, from the last output when the env echoes
-        # them (as step_mdp would carry them), else from this outer step's input
-        echoed = [k for k in info["state_keys"] if k in current.keys(True)]
-        fixed = tensordict.select(*[k for k in info["state_keys"] if k not in echoed], strict=False)
-        if not info["direct"]:  # preceding transforms may read any root entry: start from the last output
-            echoed = None
-        sub_step = info["sub_step"]
-        n_executed, uniform = 1, plan.outer is None
-        for i in range(1, plan.n_max):
-            active = planned[:, i] & ~done
-            full = bool(active.all())
-            if not full and not bool(active.any()):
-                break
-            uniform = uniform and full
-            if echoed is None:
-                sub_in = current.copy().update(fixed)
-            else:  # the base env's _step reads the action and its state inputs only
-                sub_in = fixed.copy()
-                for key in echoed:
-                    sub_in.set(key, current.get(key))
-            sub_in.set(self.action_key, plan.actions[:, i].reshape(*batch, self.action_dim))
-            if skip_key is not None:
-                sub_in.set(skip_key, planned[:, i + 1].reshape(info["skip_shape"]))
-            if not full:
-                sub_in.set("_step", active.reshape(batch))
-            sub_out = sub_step(sub_in)
-
-            for key in reward_keys:
-                new_reward = sub_out.get(key)
-                if not full:
-                    new_reward = torch.where(_expand(active, new_reward, batch), new_reward, 0)
-                totals[key] = totals[key] + new_reward
-            for store, combine in ((maxima, torch.maximum), (anys, torch.logical_or)):
-                for key, value in store.items():
-                    new_value = sub_out.get(key)
-                    if not full:
-                        new_value = torch.where(_expand(active, new_value, batch), new_value, value)
-                    store[key] = combine(value, new_value)
-            flag = sub_out.get(self.rendered_key, None)
-            if flag is not None:
-                rendered = rendered + (_flat(flag, n).to(device) & active)
-            sub_done = _flat_done(sub_out, done_keys, n, device)
-            done = sub_done if full else done | (sub_done & active)
-            executed = executed + active
-            n_executed += 1
-            current = sub_out if full else torch.where(active.reshape(batch), sub_out, current)
-        if n_executed > 1:
-            for store in (totals, maxima, anys):
-                for key, value in store.items():
-                    current.set(key, value)
-        return current, executed, rendered, n_executed if uniform else executed
-
-    @staticmethod
-    def _write_diagnostics(td, info, cor, steps, offloaded, rendered) -> None:
-        diag = TensorDict(
-            {"cor": cor, "steps": steps, "offloaded": offloaded, "rendered": rendered},
-            batch_size=info["batch"],
-        )
-        td.set(DIAG_KEY, diag)
-
-
-def _leaf(key: NestedKey) -> str:
-    return key[-1] if isinstance(key, tuple) else key
-
-
-def _flat(value: torch.Tensor, n: int) -> torch.Tensor:
-    """A per-env flag [*B, ...] as [N] (any over the trailing dims)."""
-    return value.reshape(n) if value.numel() == n else value.reshape(n, -1).any(-1)
-
-
-def _flat_done(td: TensorDictBase, done_keys, n: int, device) -> torch.Tensor:
-    done = None
-    for key in done_keys:
-        value = td.get(key, None)
-        if value is not None:
-            value = _flat(value, n).to(device)
-            done = value if done is None else done | value
-    return torch.zeros(n, dtype=torch.bool, device=device) if done is None else done
-
-
-def _expand(mask: torch.Tensor, like: torch.Tensor, batch: torch.Size) -> torch.Tensor:
-    """A flat [N] env mask viewed as [*batch, 1, ...] to broadcast against ``like``."""
-    return mask.reshape(*batch, *([1] * (like.ndim - len(batch))))
 
 
 def _check_float(name: str, value) -> float:
@@ -677,49 +636,3 @@ def _check_int(name: str, value, *, low: int, high: int | None = None) -> int:
         raise ValueError(f"SRILOffload: {name} must be {bound}, got {value}")
     return value
 
-
-def episode_totals(rollout: TensorDictBase) -> dict[str, torch.Tensor]:
-    """Per-episode totals of a rollout of an env transformed by :class:`SRILOffload`.
-
-    Sums the ``("next", "sril", ...)`` diagnostics over the time dim (the last batch dim) up to and
-    including each env's first done step (later steps belong to another episode, or repeat the last
-    step of a finished env under ``rollout(break_when_all_done=True)``). Frames rendered by the reset
-    are not counted.
-
-    Returns:
-        dict of int64 tensors of the rollout's leading batch shape (0-dim for a single env):
-        ``control_steps``, ``policy_calls``, ``offloaded_steps``, ``rendered_frames``.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> steps = torch.tensor([[1], [5], [5]])
-        >>> rollout = TensorDict({"next": {
-        ...     "sril": {"steps": steps, "offloaded": steps - 1, "rendered": torch.ones(3, 1).long()},
-        ...     "done": torch.tensor([[False], [True], [False]])}}, [3])
-        >>> {k: int(v) for k, v in episode_totals(rollout).items()}
-        {'control_steps': 6, 'policy_calls': 2, 'offloaded_steps': 4, 'rendered_frames': 2}
-    """
-    time_dim = rollout.batch_dims - 1
-    if time_dim < 0:
-        raise ValueError("episode_totals: expected a rollout with a time dim (batch_dims >= 1)")
-    diag = rollout.get(("next", DIAG_KEY), None)
-    if diag is None:
-        raise KeyError(f"episode_totals: the rollout has no ('next', {DIAG_KEY!r}) diagnostics (SRILOffload)")
-    steps = diag.get("steps")
-    done = rollout.get(("next", "done"), None)
-    if done is None:
-        valid = torch.ones_like(steps, dtype=torch.bool)
-    else:
-        done = done.reshape(steps.shape).long()
-        valid = (done.cumsum(time_dim) - done) == 0  # no done before this step
-
-    def total(value: torch.Tensor) -> torch.Tensor:
-        return (value * valid).sum(time_dim).squeeze(-1)
-
-    return {
-        "control_steps": total(steps),
-        "policy_calls": total((steps > 0).long()),
-        "offloaded_steps": total(diag.get("offloaded")),
-        "rendered_frames": total(diag.get("rendered")),
-    }

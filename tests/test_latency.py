@@ -1,0 +1,379 @@
+"""Inference latency in SRILOffload (delayed chunks, sync vs async), checked against a step-by-step reference."""
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from sril_trl.evaluation.metrics import loop_time
+from sril_trl.evaluation.rollout import TimedPolicy
+from sril_trl.transforms.latency import hold_uncovered, measured_delay
+from sril_trl.transforms.offload import SRILOffload, episode_totals
+from test_offload import (
+    ChunkPolicy,
+    ToyEnv,
+    executed_actions,
+    random_chunks,
+    regime_chunks,
+    reference_episode,
+    skip_flags,
+)
+
+TIME = ("timing", "policy_s")
+
+
+# ---------------------------------------------------------------------------------------------- reference
+def delayed_reference(fn, env_id, *, K, C, A=14, mode, execution, delays, m=0.05, cot=0.8, mced=2, mcod=3,
+                      max_steps=20):
+    """The timeline of sril_trl.transforms.latency, one control step at a time, with an explicit list of the
+    chunks received so far. ``delays(call, t)``: the delay of the episode's call number ``call`` made on the
+    observation of step ``t``. The start command is ToyEnv's, zeros."""
+    chunks = []  # (call step s, first step it may drive, chunk), in arrival order
+    t, call, last = 0, 0, torch.zeros(A, dtype=torch.float64)
+    out = {"actions": [], "skips": [], "outer": [], "held": [], "cors": [], "delays": [], "offloaded": []}
+
+    def covering(u):
+        return [c[u - s, :A] for s, first, c in chunks if first <= u < s + K]
+
+    def command(u):  # None: nothing covers step u (hold)
+        preds = covering(u)
+        if not preds:
+            return None
+        w = torch.tensor([math.exp(-m * (len(preds) - 1 - i)) for i in range(len(preds))], dtype=torch.float64)
+        return (torch.stack(preds) * w[:, None]).sum(0) / w.sum()
+
+    def cor_and_count(u):
+        preds = covering(u)
+        if not preds:
+            return 0.0, 0
+        return math.exp(-float(torch.stack(preds).std(0, unbiased=False).mean())), len(preds)
+
+    def join(chunk, d):
+        nonlocal chunks
+        entry = (t, t + d, chunk)
+        chunks = [entry] if mode == "act_chunk" else chunks + [entry]
+
+    while True:
+        d = delays(call, t)
+        call += 1
+        chunk = fn(env_id, t, K, C).float().double()  # what the policy hands over (float32)
+        if execution == "sync" or d == 0:
+            plan = [None] * d  # the robot waits
+            join(chunk, d)
+            plan.append(command(t + d))
+            cor, count = cor_and_count(t + d + 1)
+            room, own = K - d - 1, d + 1
+        else:
+            plan = [command(t + i) for i in range(d)]  # the chunks already received
+            join(chunk, d)
+            cor, count = cor_and_count(t + d)
+            room, own = K - 2 * d, d
+        room = max(room, 0)
+        extra = {"act_te": 0, "act_chunk": room,
+                 "sril": min(mcod, room) if cor > cot and count >= mced else 0}[mode]
+        plan += [command(t + len(plan) + i) for i in range(extra)]
+        steps = held = 0
+        done = False
+        for i, action in enumerate(plan):
+            if action is None:
+                action, held = last, held + 1
+            out["actions"].append(action)
+            out["skips"].append(i < len(plan) - 1)
+            last = action
+            t += 1
+            steps += 1
+            if t >= max_steps:
+                done = True
+                break
+        for key, value in (("outer", steps), ("held", held), ("cors", cor), ("delays", d),
+                           ("offloaded", max(0, steps - own))):
+            out[key].append(value)
+        if done:
+            return out
+
+
+def check_against(rollout, base, ref, episode=0):
+    """The rollout of one env (time dim only) reproduces ``ref`` exactly (actions to float32 precision)."""
+    torch.testing.assert_close(executed_actions(base, episode), torch.stack(ref["actions"]), rtol=0, atol=1e-5)
+    assert skip_flags(base, episode) == ref["skips"]
+    diag = rollout["next", "sril"]
+    assert diag["steps"].squeeze(-1).tolist() == ref["outer"]
+    if "delay" in diag.keys():
+        assert diag["held"].squeeze(-1).tolist() == ref["held"]
+        assert diag["delay"].squeeze(-1).tolist() == ref["delays"]
+    else:  # delay=0: the undelayed loop writes no delay diagnostics
+        assert set(ref["delays"]) == {0} and set(ref["held"]) == {0}
+    assert diag["offloaded"].squeeze(-1).tolist() == ref["offloaded"]
+    torch.testing.assert_close(diag["cor"].squeeze(-1).double(), torch.tensor(ref["cors"], dtype=torch.float64),
+                               rtol=0, atol=1e-5)
+
+
+def fixed(d):
+    return lambda call, t: d
+
+
+def rollout_of(transform, fn, K, max_steps, policy=None):
+    base = ToyEnv(max_steps=max_steps)
+    env = TransformedEnv(base, transform)
+    policy = ChunkPolicy(fn, K, 14) if policy is None else policy
+    return base, policy, env.rollout(1000, policy)
+
+
+# ---------------------------------------------------------------------------------------------- timeline
+CHUNKS = {"act_te": random_chunks(seed=11), "act_chunk": random_chunks(seed=12),
+          "sril": regime_chunks(seed=13, noisy=0.5, period=4)}
+
+
+@pytest.mark.parametrize("mode, execution, d", list(itertools.product(
+    ("act_te", "act_chunk", "sril"), ("sync", "async"), (0, 1, 3))))
+def test_delayed_timeline_matches_the_step_by_step_reference(mode, execution, d):
+    K, T = 8, 23
+    fn = CHUNKS[mode]
+    transform = SRILOffload(K, mode=mode, m=0.05, cot=0.8, mced=2, mcod=3, delay=d, execution=execution)
+    base, policy, rollout = rollout_of(transform, fn, K, T)
+    ref = delayed_reference(fn, 0, K=K, C=14, mode=mode, execution=execution, delays=fixed(d), max_steps=T)
+    check_against(rollout, base, ref)
+    assert policy.calls == len(ref["outer"]) == rollout.shape[0]
+    totals = {k: int(v) for k, v in episode_totals(rollout).items()}
+    assert totals["control_steps"] == T and totals.get("held_steps", 0) == sum(ref["held"])
+    assert totals.get("delay_steps", 0) == d * len(ref["outer"])
+    if mode == "sril" and (execution, d) == ("sync", 3):
+        # an outer step of d+1 = 4 steps or more: the previous chunk ends before T+d+1, mced=2 never holds
+        assert sum(ref["offloaded"]) == 0
+    elif mode == "sril":  # the offloading decisions vary along the episode
+        assert 0 < sum(ref["offloaded"]) and min(ref["offloaded"]) == 0
+
+
+def test_hand_derived_schedules():
+    # act_te, K=4, d=2 (the module docstring's worked example): sync waits 2 of every 3 steps, async holds
+    # only while its first chunk is in flight, then executes 2 buffered steps per call
+    fn = random_chunks(seed=14)
+    for execution, steps, held in (("sync", [3, 3, 3], [2, 2, 2]), ("async", [2, 2, 2, 2, 1], [2, 0, 0, 0, 0])):
+        base, _, rollout = rollout_of(SRILOffload(4, mode="act_te", delay=2, execution=execution), fn, 4, 9)
+        assert rollout["next", "sril", "steps"].squeeze(-1).tolist() == steps
+        assert rollout["next", "sril", "held"].squeeze(-1).tolist() == held
+        c = {s: fn(0, s, 4, 14).float().double() for s in range(0, 9)}
+        expected = {"sync": [0, 0, c[0][2], c[0][2], c[0][2], c[3][2], c[3][2], c[3][2], c[6][2]],
+                    "async": [0, 0, c[0][2], c[0][3], c[2][2], c[2][3], c[4][2], c[4][3], c[6][2]]}[execution]
+        expected = torch.stack([torch.zeros(14, dtype=torch.float64) if isinstance(e, int) else e for e in expected])
+        torch.testing.assert_close(executed_actions(base), expected, rtol=0, atol=1e-6)
+    # act_chunk, K=5, d=1, async: the chunk runs open loop K-2d = 3 steps after it arrives, its last step
+    # is executed while the next call is in flight (no hold after the first call)
+    _, _, rollout = rollout_of(SRILOffload(5, mode="act_chunk", delay=1, execution="async"), fn, 5, 12)
+    assert rollout["next", "sril", "steps"].squeeze(-1).tolist() == [4, 4, 4]
+    assert rollout["next", "sril", "held"].squeeze(-1).tolist() == [1, 0, 0]
+
+
+def test_a_chunk_later_than_its_horizon_is_dropped_and_the_robot_holds():
+    K, d, T = 3, 4, 14
+    for execution in ("sync", "async"):
+        base, _, rollout = rollout_of(SRILOffload(K, mode="act_te", delay=d, execution=execution),
+                                      random_chunks(seed=15), K, T)
+        assert executed_actions(base).eq(0).all()  # ToyEnv's start command, held for the whole episode
+        assert int(episode_totals(rollout)["held_steps"]) == T
+        ref = delayed_reference(random_chunks(seed=15), 0, K=K, C=14, mode="act_te", execution=execution,
+                                delays=fixed(d), max_steps=T)
+        check_against(rollout, base, ref)
+
+
+def test_hold_repeats_positions_without_velocity_feedforward():
+    actions = torch.arange(12, dtype=torch.float64).reshape(1, 3, 4)
+    covered = torch.tensor([[True, False, True]])
+    held = hold_uncovered(actions, covered, torch.tensor([[-1.0, -2.0]]))
+    assert held[0].tolist() == [[0, 1, 2, 3], [0, 1, 0, 0], [8, 9, 10, 11]]
+    none = hold_uncovered(actions, torch.zeros(1, 3, dtype=torch.bool), torch.tensor([[-1.0, -2.0]]))
+    assert none[0].tolist() == [[-1, -2, 0, 0]] * 3
+
+
+# ---------------------------------------------------------------------------------------------- delay 0
+@pytest.mark.parametrize("mode", ["act_te", "act_chunk", "sril"])
+def test_delay_zero_is_todays_loop(mode):
+    K, T = 6, 23
+    fn = CHUNKS[mode]
+    kwargs = dict(mode=mode, m=0.05, cot=0.8, mced=2, mcod=3)
+    runs = {}
+    for name, extra in (("default", {}), ("sync", {"delay": 0}), ("async", {"delay": 0, "execution": "async"})):
+        runs[name] = rollout_of(SRILOffload(K, **kwargs, **extra), fn, K, T)
+    base, policy, rollout = runs["default"]
+    for name in ("sync", "async"):
+        other_base, other_policy, other = runs[name]
+        assert torch.equal(executed_actions(other_base), executed_actions(base))
+        assert skip_flags(other_base) == skip_flags(base) and other_policy.calls == policy.calls
+        assert set(other["next", "sril"].keys()) == {"cor", "steps", "offloaded", "rendered"}
+        assert (other["next", "sril"] == rollout["next", "sril"]).all()
+    # the undelayed path is the paper's loop (test_offload's reference)
+    ref = reference_episode(fn, 0, K=K, C=14, A=14, mode=mode, m=0.05, cot=0.8, mced=2, mcod=3, max_steps=T)
+    torch.testing.assert_close(executed_actions(base), torch.stack(ref["actions"]), rtol=0, atol=1e-5)
+    # a measured delay whose calls all fit in one period goes through the delayed planner: same loop, bit for bit
+    fast = TimedPolicy(ChunkPolicy(fn, K, 14), clock=fake_clock([0.019]))
+    measured_base, measured_policy, measured = rollout_of(SRILOffload(K, **kwargs, delay="measured"), fn, K, T,
+                                                          policy=fast)
+    assert torch.equal(executed_actions(measured_base), executed_actions(base))
+    assert skip_flags(measured_base) == skip_flags(base)
+    for key in ("cor", "steps", "offloaded", "rendered"):
+        assert torch.equal(measured["next", "sril", key], rollout["next", "sril", key]), key
+    assert measured["next", "sril", "delay"].eq(0).all() and measured["next", "sril", "held"].eq(0).all()
+
+
+# ---------------------------------------------------------------------------------------------- measured
+def fake_clock(durations):
+    """A clock for TimedPolicy (called at the start and end of each call): call i lasts durations[i % n]."""
+    state = {"now": 0.0, "calls": 0}
+
+    def clock():
+        if state["calls"] % 2:  # an end: advance by this call's duration
+            state["now"] += durations[(state["calls"] // 2) % len(durations)]
+        state["calls"] += 1
+        return state["now"]
+
+    return clock
+
+
+def test_measured_delay_boundaries():
+    compute = torch.tensor([0.0, 0.005, 0.02, 0.0200001, 0.04, 0.06, 0.243])
+    assert measured_delay(compute, 0.02).tolist() == [0, 0, 0, 1, 1, 2, 12]
+    for bad in (-0.001, float("nan")):
+        with pytest.raises(ValueError, match="measured compute times must be finite and >= 0 s"):
+            measured_delay(torch.tensor([bad]), 0.02)
+
+
+@pytest.mark.parametrize("execution", ["sync", "async"])
+def test_measured_delay_from_a_fake_clock(execution):
+    K, T = 6, 25
+    durations = [0.005, 0.03, 0.07, 0.02, 0.041]  # d = 0, 1, 3, 0, 2, then again
+    expected = [0, 1, 3, 0, 2]
+    fn = CHUNKS["sril"]
+    policy = TimedPolicy(ChunkPolicy(fn, K, 14), clock=fake_clock(durations))
+    transform = SRILOffload(K, mode="sril", m=0.05, cot=0.8, mced=2, mcod=3, delay="measured", execution=execution)
+    base, _, rollout = rollout_of(transform, fn, K, T, policy=policy)
+    ref = delayed_reference(fn, 0, K=K, C=14, mode="sril", execution=execution,
+                            delays=lambda call, t: expected[call % 5], max_steps=T)
+    check_against(rollout, base, ref)
+    compute = rollout.get(TIME).reshape(-1).tolist()
+    assert compute == pytest.approx([durations[i % 5] for i in range(len(compute))])
+    # the waiting is inside the steps: loop time is robot time (every call fits its d + 1 periods)
+    steps = rollout["next", "sril", "steps"].reshape(-1).tolist()
+    delays = rollout["next", "sril", "delay"].reshape(-1).tolist()
+    assert loop_time(compute, steps, delays=delays) == pytest.approx(T * 0.02)
+
+
+def test_measured_delay_needs_the_timing_key():
+    env = TransformedEnv(ToyEnv(), SRILOffload(4, delay="measured"))
+    td = env.reset().set(("vla_action", "chunk"), torch.zeros(4, 14))
+    with pytest.raises(KeyError, match=r"delay='measured' reads the policy call's wall time \(s\) from "
+                                       r"\('timing', 'policy_s'\), which the tensordict lacks"):
+        env.step(td)
+    held = TransformedEnv(ToyEnv(), SRILOffload(4, delay=1, hold_key=("observation", "nothing")))
+    with pytest.raises(KeyError, match=r"delay=1 holds the last command, read from \('observation', 'nothing'\)"):
+        held.step(held.reset().set(("vla_action", "chunk"), torch.zeros(4, 14)))
+
+
+# ---------------------------------------------------------------------------------------------- batches
+class TimedChunkPolicy(ChunkPolicy):
+    """ChunkPolicy that also reports a per-env compute time, ``seconds(env_id, step)``."""
+
+    def __init__(self, fn, K, C, seconds):
+        super().__init__(fn, K, C)
+        self.seconds = seconds
+        self.out_keys = self.out_keys + [TIME]
+
+    def forward(self, td):
+        td = super().forward(td)
+        steps = td["observation", "step"].reshape(-1).tolist()
+        ids = td["observation", "env_id"].reshape(-1).tolist()
+        td.set(TIME, torch.tensor([[self.seconds(e, s)] for e, s in zip(ids, steps)]).reshape(*td.batch_size, 1))
+        return td
+
+
+@pytest.mark.parametrize("execution", ["sync", "async"])
+def test_per_env_delays_in_a_batched_env(execution):
+    K, max_steps, n_outer = 6, (9, 100), 14
+    fn = CHUNKS["sril"]
+
+    def delay_of(env_id, t):  # env 0 alternates 0 / 2, env 1 cycles 1, 3, 0 with its step
+        return (0, 2)[t % 2] if env_id == 0 else (1, 3, 0)[t % 3]
+
+    policy = TimedChunkPolicy(fn, K, 14, lambda e, t: 0.02 * delay_of(e, t) + 0.01)
+    envs = [ToyEnv(max_steps=max_steps[i], env_id=i) for i in range(2)]
+    env = TransformedEnv(SerialEnv(2, [lambda e=e: e for e in envs]),
+                         SRILOffload(K, mode="sril", m=0.05, cot=0.8, mced=2, mcod=3, delay="measured",
+                                     execution=execution))
+    rollout = env.rollout(n_outer, policy, break_when_any_done=False)  # env 0 finishes and restarts
+    refs = [delayed_reference(fn, i, K=K, C=14, mode="sril", execution=execution,
+                              delays=lambda call, t, i=i: delay_of(i, t), max_steps=max_steps[i]) for i in range(2)]
+    assert refs[0]["outer"] != refs[1]["outer"][: len(refs[0]["outer"])]  # the schedules differ
+    steps = rollout["next", "sril", "steps"].squeeze(-1)
+    delays = rollout["next", "sril", "delay"].squeeze(-1)
+    n0 = len(refs[0]["outer"])
+    assert len(envs[0].episodes) >= 2
+    for episode in range(len(envs[0].episodes) - 1):  # each complete episode of env 0, from an empty buffer
+        torch.testing.assert_close(executed_actions(envs[0], episode), torch.stack(refs[0]["actions"]),
+                                   rtol=0, atol=1e-5)
+        assert skip_flags(envs[0], episode) == refs[0]["skips"]
+        assert steps[0, episode * n0:(episode + 1) * n0].tolist() == refs[0]["outer"]
+        assert delays[0, episode * n0:(episode + 1) * n0].tolist() == refs[0]["delays"]
+    n_exec = int(steps[1].sum())
+    torch.testing.assert_close(executed_actions(envs[1]), torch.stack(refs[1]["actions"][:n_exec]), rtol=0, atol=1e-5)
+    assert steps[1].tolist() == refs[1]["outer"][:n_outer]
+    assert delays[1].tolist() == refs[1]["delays"][:n_outer]
+    assert rollout["next", "sril", "held"][1].squeeze(-1).tolist() == refs[1]["held"][:n_outer]
+
+
+def test_batched_env_with_a_masked_env_keeps_its_buffer():
+    # break_when_all_done steps only the unfinished env ("_step" mask): the finished one stays untouched
+    K = 4
+    envs = [ToyEnv(max_steps=s, env_id=i) for i, s in enumerate((3, 10))]
+    env = TransformedEnv(SerialEnv(2, [lambda e=e: e for e in envs]), SRILOffload(K, mode="act_te", delay=1,
+                                                                                 execution="async"))
+    rollout = env.rollout(12, ChunkPolicy(random_chunks(seed=16), K, 14), break_when_any_done=False,
+                          break_when_all_done=True)
+    totals = episode_totals(rollout)
+    assert totals["control_steps"].tolist() == [3, 10] and totals["policy_calls"].tolist() == [3, 10]
+    assert len(envs[0].episodes[0]) == 3 and totals["held_steps"].tolist() == [1, 1]
+
+
+# ---------------------------------------------------------------------------------------------- specs
+@pytest.mark.parametrize("mode, execution", list(itertools.product(("sril", "act_te", "act_chunk"),
+                                                                    ("sync", "async"))))
+def test_check_env_specs_with_a_delay(mode, execution):
+    kwargs = dict(mode=mode, cot=0.01, mced=1, delay=2, execution=execution)
+    env = TransformedEnv(ToyEnv(max_steps=9), SRILOffload(4, **kwargs))
+    check_env_specs(env)
+    assert env.full_observation_spec["sril", "held"].dtype == torch.int64
+    serial = SerialEnv(2, [lambda: ToyEnv(max_steps=7), lambda: ToyEnv(max_steps=9, env_id=1)])
+    check_env_specs(TransformedEnv(serial, SRILOffload(4, **kwargs)))
+
+
+def test_real_env_specs_with_a_delay():
+    from sril_trl.envs import make_env
+
+    for execution in ("sync", "async"):
+        check_env_specs(TransformedEnv(make_env("transfer_cube", obs="state", seed=0, max_steps=8),
+                                       SRILOffload(4, mode="sril", cot=0.01, mced=1, delay=2, execution=execution)))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(delay=-1), r"delay must be an int >= 0 or 'measured', got -1"),
+    (dict(delay="abc"), r"delay must be an int >= 0 or 'measured', got 'abc'"),
+    (dict(delay=1.5), r"delay must be an int >= 0 or 'measured', got 1.5"),
+    (dict(delay=True), r"delay must be an int >= 0 or 'measured', got True"),
+    (dict(execution="later"), r"execution must be one of \['sync', 'async'\], got 'later'"),
+    (dict(delay="measured", dt=0.0), r"dt must be > 0, got 0.0"),
+])
+def test_bad_latency_config(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SRILOffload(4, **kwargs)
+
+
+def test_loop_time_with_delays():
+    # sync d=2 with a 50 ms call (fits 3 periods): 3 steps = 60 ms; a fixed d=0 for a 50 ms call: 50 ms
+    assert loop_time([0.05], [3], delays=[2]) == pytest.approx(0.06)
+    assert loop_time([0.05], [1], delays=[0]) == loop_time([0.05], [1]) == pytest.approx(0.05)
+    # d=1 is too short for a 70 ms call (40 ms allowed): the loop stalls 30 ms
+    assert loop_time([0.07, 0.001], [2, 2], delays=[1, 1]) == pytest.approx(0.04 + 0.03 + 0.04)
+    with pytest.raises(ValueError, match="delays and steps must have the same length"):
+        loop_time([0.1], [1], delays=[1, 2])
