@@ -42,7 +42,6 @@ Examples:
 """
 from __future__ import annotations
 
-import math
 import warnings
 from typing import NamedTuple, Sequence
 
@@ -64,6 +63,7 @@ from sril_trl.keys import (
     STAGE,
     SUCCESS,
 )
+from sril_trl.transforms.checks import check_chunk, check_float, check_int
 from sril_trl.transforms.diagnostics import DIAG_KEY, diagnostics_spec, episode_totals, write_diagnostics
 from sril_trl.transforms.ensemble import ChunkEnsemble
 from sril_trl.transforms.latency import (
@@ -245,32 +245,32 @@ class SRILOffload(Transform):
         if mode not in _MODES:
             raise ValueError(f"SRILOffload: unknown mode {mode!r}, expected one of {list(_MODES)}")
         self.mode = mode
-        self.chunk_size = K = _check_int("chunk_size", chunk_size, low=1)
-        self.action_dim = A = _check_int("action_dim", action_dim, low=1)
-        self.chunk_dim = _check_int("chunk_dim", A if chunk_dim is None else chunk_dim, low=A)
-        self.cor_dims = n_cor = _check_int("cor_dims", A if cor_dims is None else cor_dims, low=1, high=A)
+        self.chunk_size = K = check_int("chunk_size", chunk_size, low=1)
+        self.action_dim = A = check_int("action_dim", action_dim, low=1)
+        self.chunk_dim = check_int("chunk_dim", A if chunk_dim is None else chunk_dim, low=A)
+        self.cor_dims = n_cor = check_int("cor_dims", A if cor_dims is None else cor_dims, low=1, high=A)
         # ACT's weighting in both ensembling modes by default, so that sril differs from act_te by
         # offloading alone (the paper gives no m)
-        self.m = _check_float("m", -0.01 if m is None else m)
+        self.m = check_float("m", -0.01 if m is None else m)
         if -self.m * (K - 1) > 50:  # the online sums hold relative weights up to exp(-m (K-1))
             raise ValueError(
                 f"SRILOffload: m={self.m} with chunk_size={K} gives the oldest prediction a relative "
                 f"weight exp({-self.m * (K - 1):.3g}); use m >= {-50 / (K - 1):.3g}"
             )
-        cot = _check_float("cot", 0.9 if cot is None else cot)
+        cot = check_float("cot", 0.9 if cot is None else cot)
         if not 0.0 < cot <= 1.0:
             raise ValueError(f"SRILOffload: cot must be in (0, 1], got {cot!r}")
         self.cot = cot
         if mced is None:
             mced = min(5, max(1, K - 1))
-        self.mced = _check_int("mced", mced, low=1, high=K)
+        self.mced = check_int("mced", mced, low=1, high=K)
         if self.mced == K and mode == "sril":
             warnings.warn(
                 f"SRILOffload: mced={K} = chunk_size never offloads (at most K-1 = {K - 1} "
                 "predictions cover the next step)",
                 stacklevel=2,
             )
-        self.mcod = _check_int("mcod", 10 if mcod is None else mcod, low=1)
+        self.mcod = check_int("mcod", 10 if mcod is None else mcod, low=1)
         if action_std is None:
             sigma = torch.ones(n_cor, dtype=torch.float64)
         else:
@@ -296,7 +296,7 @@ class SRILOffload(Transform):
         self._offload_len = min(self.mcod, K - 1)
         self.delay = check_delay(delay)
         self.execution = check_execution(execution)
-        self.dt = _check_float("dt", dt)
+        self.dt = check_float("dt", dt)
         if self.dt <= 0:
             raise ValueError(f"SRILOffload: dt must be > 0, got {dt!r}")
         self.timing_key = timing_key
@@ -480,32 +480,7 @@ class SRILOffload(Transform):
                 f"{list(info['batch'])} (stepping a subset of a non-batch-locked env is not supported)"
             )
         K, C, A = self.chunk_size, self.chunk_dim, self.action_dim
-        chunk = tensordict.get(self.chunk_key, None)
-        if chunk is None:
-            raise KeyError(
-                f"SRILOffload: the policy must write {self.chunk_key!r} of shape [*batch, K, C] = "
-                f"{[*batch, K, C]} before env.step; keys found: {list(tensordict.keys(True, True))}"
-            )
-        if chunk.shape != (*batch, K, C):
-            raise ValueError(
-                f"SRILOffload: {self.chunk_key!r} must have shape [*batch, K, C] = {[*batch, K, C]}, "
-                f"got {list(chunk.shape)}"
-            )
-        if not chunk.is_floating_point():
-            raise TypeError(f"SRILOffload: {self.chunk_key!r} must be floating point, got {chunk.dtype}")
-        if not math.isfinite(chunk.sum().item()):  # one reduction; NaN/inf anywhere makes the sum non-finite
-            bad = (~torch.isfinite(chunk.reshape(n, -1))).any(-1).nonzero().flatten().tolist()
-            if bad:
-                raise ValueError(f"SRILOffload: {self.chunk_key!r} contains NaN/inf in env rows {bad}")
-            # every value is finite but the sum overflows: values near the dtype's limit, far from any action
-            flat = chunk.reshape(n, -1).double().abs()
-            row_sums = flat.sum(-1)
-            rows = (row_sums > torch.finfo(chunk.dtype).max).nonzero().flatten().tolist()
-            rows = rows or [int(row_sums.argmax())]
-            raise ValueError(
-                f"SRILOffload: {self.chunk_key!r} overflows {chunk.dtype} (finite values up to "
-                f"{float(flat.max()):.3g}) in env rows {rows}; actions must be in physical units"
-            )
+        chunk = check_chunk(tensordict, self.chunk_key, batch, K, C)
 
         buf = self._ensure_buffer(n, chunk.device, torch.float64)
         outer = tensordict.get("_step", None)
@@ -616,23 +591,3 @@ class SRILOffload(Transform):
         write_diagnostics(current, info["batch"], cor.to(torch.float32).reshape(shape), executed.reshape(shape),
                           offloaded.reshape(shape), rendered.reshape(shape), *extra)
         return current
-
-
-def _check_float(name: str, value) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"SRILOffload: {name} must be a float, got {value!r}") from None
-    if not math.isfinite(out):
-        raise ValueError(f"SRILOffload: {name} must be finite, got {value!r}")
-    return out
-
-
-def _check_int(name: str, value, *, low: int, high: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"SRILOffload: {name} must be an int, got {value!r}")
-    if value < low or (high is not None and value > high):
-        bound = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"SRILOffload: {name} must be {bound}, got {value}")
-    return value
-
