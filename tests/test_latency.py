@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
 import pytest
@@ -377,3 +378,111 @@ def test_loop_time_with_delays():
     assert loop_time([0.07, 0.001], [2, 2], delays=[1, 1]) == pytest.approx(0.04 + 0.03 + 0.04)
     with pytest.raises(ValueError, match="delays and steps must have the same length"):
         loop_time([0.1], [1], delays=[1, 2])
+
+
+# ---------------------------------------------------------------------------------------------- eval, sweep, CLI
+def tiny_checkpoint(tmp_path, preset, name, seed):
+    from sril_trl.modules import make_policy, policy_checkpoint, save_checkpoint
+
+    torch.manual_seed(seed)
+    policy = make_policy(preset, chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="transfer_cube")
+    save_checkpoint(policy_checkpoint(policy, train_config={"seed": seed}), tmp_path / name / "checkpoint.pt")
+    return str(tmp_path / name)
+
+
+def test_evaluate_with_a_delay_counts_the_waiting_once():
+    from sril_trl.evaluation import evaluate
+    from sril_trl.modules import make_policy
+
+    torch.manual_seed(0)
+    policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="transfer_cube").eval()
+    report = evaluate(policy, "transfer_cube", "act_te", episodes=1, max_steps=12, progress=False, delay=2)
+    ep = report["episodes"][0]
+    assert (ep["control_steps"], ep["policy_calls"]) == (12, 4)  # 3 steps per call, 2 of them held
+    assert ep["extra"] == {"held_steps": 8, "delay_steps": 8}
+    assert report["offload"]["delay"] == 2 and report["offload"]["execution"] == "sync"
+    # a tiny policy's call is far below (d+1) DT: the loop never waits beyond the held steps
+    assert ep["loop_time_s"] == pytest.approx(ep["robot_time_s"])
+    assert report["summary"]["delay_mean"] == 2.0
+    measured = evaluate(policy, "transfer_cube", "act_te", episodes=1, max_steps=12, progress=False,
+                        delay="measured", execution="async")
+    assert measured["episodes"][0]["control_steps"] == 12 and measured["summary"]["delay_mean"] >= 0
+
+
+def test_tiny_latency_sweep_writes_rows_and_reuses_its_cache(tmp_path, monkeypatch):
+    from sril_trl.evaluation import latency as sweep
+    from sril_trl.evaluation import rollout
+
+    act = [tiny_checkpoint(tmp_path, "act", f"act_s{s}", s) for s in (3, 4)]
+    sril = [tiny_checkpoint(tmp_path, "sril", "sril_s5", 5)]
+    cfg = sweep.LatencySweepConfig(task="transfer_cube", runs={"act": act, "sril": sril}, name="tiny", delays=[0, 2],
+                                   episodes=1, max_steps=8, root=str(tmp_path / "results"))
+    summary = sweep.run_latency_sweep(cfg, command="sril latency-sweep --name tiny")
+    out = tmp_path / "results" / "tiny"
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["rows"] == json.loads(json.dumps(summary["rows"]))
+    keys = [(r["variant"], r["execution"], r["delay"], r["train_seed"]) for r in on_disk["rows"]]
+    assert keys == ([(v, e, d, s) for s in (3, 4) for v in ("act_chunk", "act_te") for e in ("sync", "async")
+                     for d in (0, 2)] + [("sril", e, d, 5) for e in ("sync", "async") for d in (0, 2)])
+    for row in on_disk["rows"]:
+        for key in ("task", "variant", "execution", "delay", "train_seed", "episodes", "success_rate", "robot_time_s",
+                    "loop_time_s", "policy_calls_mean", "stage_rates", "held_steps_mean", "delay_mean"):
+            assert key in row, key
+        assert row["episodes"] == 1 and set(row["stage_rates"]) == {"Lift", "Transfer"}
+        assert row["offload"]["delay"] == row["delay"]
+    # d = 0 is evaluated once per checkpoint and variant, reported under both executions
+    evals = sorted(p.name for p in (out / "evals" / "transfer_cube").iterdir())
+    assert len(evals) == 5 * 3 and "act_te_d0_act_s3.json" in evals and "sril_async_d2_sril_s5.json" in evals
+    zero = [r for r in on_disk["rows"] if r["delay"] == 0 and r["variant"] == "act_te" and r["train_seed"] == 3]
+    assert len(zero) == 2 and zero[0]["policy_calls_mean"] == zero[1]["policy_calls_mean"]
+    table = (out / "table.md").read_text()
+    assert "| ACT (No Integration) | async | 2 |" in table and (out / "success_vs_delay.png").exists()
+    assert "over 2 training seed(s)" in table
+    # resumable: a rerun evaluates nothing
+    monkeypatch.setattr(rollout, "evaluate", lambda *a, **k: pytest.fail("a cached evaluation was redone"))
+    again = sweep.run_latency_sweep(cfg, command="sril latency-sweep --name tiny")
+    assert json.loads(json.dumps(again["rows"])) == on_disk["rows"]
+    # a cached result of other settings is refused, not reused
+    with pytest.raises(sweep.StaleResultError, match=r"act_chunk_d0_act_s3.json was made with other settings"):
+        sweep.run_latency_sweep(sweep.LatencySweepConfig(**{**cfg.__dict__, "episodes": 2}))
+
+
+def test_latency_sweep_cli(tmp_path, capsys):
+    from sril_trl.cli import main
+
+    act = tiny_checkpoint(tmp_path, "act", "act_s0", 0)
+    code = main(["latency-sweep", "--task", "transfer_cube", "--act-run", act, "--variants", "act_te",
+                 "--executions", "async", "--delays", "0,1", "--episodes", "1", "--max-steps", "6",
+                 "--name", "cli", "--root", str(tmp_path / "results")])
+    out = capsys.readouterr().out
+    assert code == 0 and "| ACT | async | 1 |" in out and "| ACT | async | 0 |" in out
+    rows = json.loads((tmp_path / "results" / "cli" / "summary.json").read_text())["rows"]
+    assert [(r["variant"], r["execution"], r["delay"]) for r in rows] == [("act_te", "async", 0), ("act_te", "async", 1)]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--run", "r", "--task", "transfer_cube", "--delay", "-1"],
+     "sril eval: argument --delay: must be an int >= 0 or 'measured', got '-1'"),
+    (["eval", "--run", "r", "--task", "transfer_cube", "--delay", "abc"],
+     "sril eval: argument --delay: must be an int >= 0 or 'measured', got 'abc'"),
+    (["eval", "--run", "r", "--task", "transfer_cube", "--execution", "later"],
+     "sril eval: argument --execution: invalid choice: 'later' (choose from 'sync', 'async')"),
+    (["latency-sweep", "--task", "transfer_cube", "--delays", "0,x"],
+     "sril latency-sweep: argument --delays: --delays must be comma-separated ints >= 0 or 'measured', got '0,x'"),
+    (["latency-sweep", "--task", "transfer_cube"],
+     "sril latency-sweep: no checkpoint for the variants ['act_chunk', 'act_te', 'sril']: give --act-run and/or "
+     "--sril-run (the presets they need: act, sril)"),
+    (["latency-sweep", "--task", "transfer_cube", "--act-run", "nowhere"],
+     "sril latency-sweep: no policy checkpoint at 'nowhere'"),
+    (["latency-sweep", "--task", "transfer_cube", "--act-run", "x", "--delays", "1,1"],
+     "sril latency-sweep: delays must be distinct, got [1, 1]"),
+    (["latency-sweep", "--task", "transfer_cube", "--act-run", "x", "--executions", "later"],
+     "sril latency-sweep: executions must be some of ['sync', 'async'], got ['later']"),
+])
+def test_cli_latency_errors(capsys, tmp_path, monkeypatch, argv, message):
+    from sril_trl.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    code = main(argv)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("sril")]
+    assert code == 2 and lines == [message] if not message.endswith("'nowhere'") else lines[0].startswith(message)

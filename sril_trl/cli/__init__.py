@@ -25,7 +25,7 @@ from sril_trl.errors import UserError
 
 # Subcommand modules, in the order `sril --help` lists them.
 SUBCOMMANDS = (
-    "record", "downsample", "train", "eval", "calibrate", "bench", "sweep_cot", "demo", "verify",
+    "record", "downsample", "train", "eval", "calibrate", "bench", "sweep_cot", "latency_sweep", "demo", "verify",
     "import_lerobot", "export_lerobot",
 )
 

@@ -58,6 +58,30 @@ def positive_int(text: str) -> int:
     return value
 
 
+def delay_type(text: str) -> int | str:
+    """An argparse type: an inference delay in control steps, an int >= 0 or ``measured``."""
+    if text == "measured":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an int >= 0 or 'measured', got {text!r}")
+    return value
+
+
+def add_latency_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--delay`` and ``--execution`` (SRILOffload's inference latency, sril_trl.transforms.latency)."""
+    g = parser.add_argument_group("inference latency (sril_trl.transforms.latency)")
+    g.add_argument("--delay", type=delay_type, default=0,
+                   help="control steps between the observation a call sees and its chunk's arrival: an int >= 0, or "
+                   "'measured' (ceil(call time / DT) - 1 per call) (default: 0, the world waits for the policy)")
+    g.add_argument("--execution", choices=("sync", "async"), default="sync",
+                   help="during the delay: sync holds the last command, async executes the chunks already received "
+                   "(default: sync; the same for --delay 0)")
+
+
 def json_object(text: str) -> dict:
     """An argparse type: a JSON object (``'{"enc_layers": 2}'``)."""
     import json

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from sril_trl.cli.common import add_gains_argument, positive_int
+from sril_trl.cli.common import add_gains_argument, add_latency_arguments, positive_int
 from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
 
 
@@ -36,6 +36,7 @@ def register(sub) -> None:
                    help="execute the chunk's velocities too (velocity feed-forward, control=joint_velocity; "
                    "sril preset, servos with damping > 0)")
     add_offload_arguments(p)
+    add_latency_arguments(p)
     p.add_argument("--no-calibration", action="store_true",
                    help="sril variant: ignore RUN/calibration.json (sril calibrate) and use the mode's defaults")
     add_sampler_arguments(p)
@@ -46,8 +47,13 @@ def format_summary(report: dict) -> str:
     s = {k: (float("nan") if v is None else v) for k, v in report["summary"].items()}
     lo, hi = s["success_ci95"]
     stages = ", ".join(f"{k} {100 * v:.1f}%" for k, v in s["stage_rates"].items())
+    offload = report.get("offload", {})
+    latency = ""
+    if offload.get("delay", 0) != 0:
+        latency = (f" [delay {offload['delay']}, {offload['execution']}: {s['delay_mean']:.2f} steps per call, "
+                   f"{s['held_steps_mean']:.1f} held steps]")
     return (
-        f"{report['task']} / {report['variant']}: success {100 * s['success_rate']:.1f}% "
+        f"{report['task']} / {report['variant']}{latency}: success {100 * s['success_rate']:.1f}% "
         f"[95% CI {100 * lo:.1f}-{100 * hi:.1f}] over {s['episodes']} episodes ({stages}); on successes: "
         f"{s['steps_mean']:.1f} steps, robot time {s['robot_time_s']:.2f} s, loop time {s['loop_time_s']:.2f} s, "
         f"{s['policy_calls_mean']:.1f} policy calls, {s['rendered_frames_mean']:.1f} frames, wall {s['wall_s']:.2f} s"
@@ -62,7 +68,7 @@ def run(args) -> int:
     from sril_trl.evaluation.rollout import policy_gains
 
     policy = apply_sampler_arguments(load_policy(args.run, task=args.task), args)
-    kwargs = offload_kwargs(args)
+    kwargs = {**offload_kwargs(args), "delay": args.delay, "execution": args.execution}
     if args.variant == "sril" and not args.no_calibration:
         kwargs = with_calibration(kwargs, args.run, args.task, policy_gains(policy, args.gains))
     report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
