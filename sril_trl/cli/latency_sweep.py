@@ -26,9 +26,9 @@ def register(sub) -> None:
                        "for act_chunk, act_te and sril, sync and async")
     p.add_argument("--task", required=True, help="task of the checkpoints")
     p.add_argument("--act-run", type=_strs, default=[],
-                   help="ACT checkpoints (run dirs or .pt files), comma-separated, one per training seed")
-    p.add_argument("--sril-run", type=_strs, default=[], help="SRIL checkpoints, comma-separated, one per training seed")
-    p.add_argument("--diffusion-run", type=_strs, default=[], help="Diffusion Policy checkpoints (diffusion* variants)")
+                   help="ACT checkpoints (run dirs or .pt files), comma-separated, one per training seed (default: none)")
+    p.add_argument("--sril-run", type=_strs, default=[], help="SRIL checkpoints, comma-separated, one per training seed (default: none)")
+    p.add_argument("--diffusion-run", type=_strs, default=[], help="Diffusion Policy checkpoints (diffusion* variants) (default: none)")
     p.add_argument("--variants", type=_strs, default=["act_chunk", "act_te", "sril"],
                    help="executors (bench rows: act_chunk, act_te, sril_no_sil, sril, diffusion, diffusion_te, "
                    "diffusion_sril); those without a checkpoint are skipped (default: act_chunk,act_te,sril)")

@@ -162,6 +162,8 @@ def evaluate(
 
     ``gains``: the servos (:class:`~sril_trl.envs.control.ServoGains`), default the policy's own
     (``policy.gains``, saved with its checkpoint), else stock. ``feedforward``: see :func:`make_eval_env`.
+    ``offload_kwargs`` go to :class:`SRILOffload`, e.g. ``delay=4, execution="async"`` (an inference delay,
+    :mod:`sril_trl.transforms.latency`; ``delay="measured"`` warms the policy up with one call first).
 
     Returns ``{"task", "variant", "offload", "policy", "gains", "episodes": [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
