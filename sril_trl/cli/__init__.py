@@ -26,7 +26,7 @@ from sril_trl.errors import UserError
 # Subcommand modules, in the order `sril --help` lists them.
 SUBCOMMANDS = (
     "record", "downsample", "train", "eval", "calibrate", "bench", "sweep_cot", "demo", "verify",
-    "import_lerobot", "export_lerobot",
+    "import_lerobot", "export_lerobot", "table1",
 )
 
 #: library exceptions printed as one line (anything else is a bug: traceback)

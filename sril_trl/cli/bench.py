@@ -4,7 +4,7 @@ from __future__ import annotations
 import shlex
 import sys
 
-from sril_trl.cli.common import comma_list, json_object, positive_int
+from sril_trl.cli.common import comma_list, json_object, parse_image_size, positive_int
 
 _ints = comma_list(int, "the list")
 _strs = comma_list(str, "the list")
@@ -16,10 +16,15 @@ def register(sub) -> None:
     p.add_argument("--tasks", type=_strs, default=["transfer_cube"])
     p.add_argument("--variants", type=_strs, default=["act_chunk", "act_te", "sril_no_sil", "sril"])
     p.add_argument("--obs", choices=("state", "pixels"), default="state")
+    p.add_argument("--cameras", type=_strs, default=["top"], help="cameras (pixels)")
+    p.add_argument("--image-size", type=parse_image_size, default=(120, 160), metavar="HxW",
+                   help="recorded and trained image size (pixels)")
     p.add_argument("--train-seeds", type=_ints, default=[0])
     p.add_argument("--demos", type=positive_int, default=50, help="recorded demos per task")
     p.add_argument("--episodes", type=positive_int, default=50, help="evaluation episodes per row")
     p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument("--max-steps", type=positive_int, default=None,
+                   help="evaluation episode length (default: the task's; shorter only for smoke runs)")
     p.add_argument("--steps", type=positive_int, default=2000, help="training steps per policy")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-4)
@@ -55,14 +60,15 @@ def config_from_args(args):
 
     return BenchConfig(
         name=args.name, tasks=args.tasks, variants=args.variants, obs=args.obs, train_seeds=args.train_seeds,
-        demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, steps=args.steps,
+        demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, max_steps=args.max_steps,
+        steps=args.steps,
         batch_size=args.batch_size, lr=args.lr, chunk_size=args.chunk_size, d_model=args.d_model,
         policy=args.policy, diffusion=args.diffusion, spam=args.spam, resimulate=args.resimulate,
         downsample=args.downsample, gains=[g.replace(";", ",") for g in args.gains],
         sril_gains=None if args.sril_gains is None else [g.replace(";", ",") for g in args.sril_gains],
         calibrate=args.calibrate,
         calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
-        root=args.root, cache=args.cache,
+        root=args.root, cache=args.cache, cameras=args.cameras, image_size=args.image_size,
     )
 
 

@@ -78,6 +78,8 @@ class BenchConfig:
     demo_seed: int = 0
     episodes: int = 50
     eval_seed: int = 100_000
+    #: evaluation episode length (default: the task's; shorter only for smoke runs)
+    max_steps: int | None = None
     steps: int = 2000
     batch_size: int = 8
     lr: float = 1e-4
@@ -239,7 +241,7 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
         return json.loads(result_file.read_text())
     policy = load_policy(run, task=task)
     report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, gains=gains,
-                      **_offload_kwargs(cfg, task, mode, run, gains))
+                      max_steps=cfg.max_steps, **_offload_kwargs(cfg, task, mode, run, gains))
     report["checkpoint"] = str(run)
     result_file.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(report, result_file)
