@@ -25,8 +25,8 @@ from sril_trl.errors import UserError
 
 # Subcommand modules, in the order `sril --help` lists them.
 SUBCOMMANDS = (
-    "record", "downsample", "train", "eval", "calibrate", "bench", "sweep_cot", "latency_sweep", "demo", "verify",
-    "import_lerobot", "export_lerobot",
+    "record", "downsample", "train", "eval", "calibrate", "bench", "table1", "sweep_cot", "latency_sweep", "demo",
+    "verify", "import_lerobot", "export_lerobot",
 )
 
 #: library exceptions printed as one line (anything else is a bug: traceback)
