@@ -13,7 +13,7 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["UserError", "DataIntegrityError", "LockedError", "NonFiniteError"]
+__all__ = ["UserError", "DataIntegrityError", "LockedError", "NonFiniteError", "DistributedError"]
 
 
 class UserError(Exception):
@@ -30,3 +30,8 @@ class LockedError(UserError, FileExistsError):
 
 class NonFiniteError(UserError, ValueError):
     """NaN/inf in training data or in a training loss."""
+
+
+class DistributedError(UserError, RuntimeError):
+    """A multi-process run cannot start or went wrong: too many processes for this machine, a failed
+    rendezvous, a rank that failed or replicas whose weights differ."""

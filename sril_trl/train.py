@@ -13,6 +13,15 @@ sample is the observation at its start step t and the target chunk of steps t..t
 episode, the steps past the episode's end repeating its last action and flagged in
 ``action_is_pad`` -- the chunks torchrl's ``ActionChunkTransform`` builds (tested equal).
 
+Data-parallel: called on every rank of a ``torch.distributed`` job (``torchrun ... -m sril_trl train``,
+``sril train --nproc N``; :func:`sril_trl.distributed.process_group`), the loss runs under
+``DistributedDataParallel`` (gradients averaged over the ranks), each rank draws its own batches from its own
+generator (rank 0 keeps the single-process seed, rank r one from (seed, r)), so the effective batch is
+world x ``batch_size``; validation batches are shared out and the losses combined; rank 0 alone writes the run
+directory. Resumable checkpoints hold every rank's RNG streams (a resume on as many ranks continues each one;
+with more ranks the new ones start fresh streams, with fewer the extra streams are dropped) and check that the
+replicas' weights are equal (``log.json`` ``replicas``). One process runs exactly the single-process code.
+
 Examples:
     >>> import tempfile
     >>> from sril_trl.data.synthetic import synthetic_dataset
@@ -25,6 +34,7 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -42,7 +52,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
-from sril_trl import keys
+from sril_trl import distributed, keys
 from sril_trl.data.demos import atomic_write_json
 from sril_trl.data.lock import output_lock
 from sril_trl.errors import NonFiniteError
@@ -328,17 +338,28 @@ def _optimizer(policy: ChunkPolicy, cfg: TrainConfig) -> torch.optim.Optimizer:
 
 
 @torch.no_grad()
-def _validate(loss_module, dataset: ChunkDataset, index: torch.Tensor, batch_size: int, device) -> dict:
+def _validate(loss_module, dataset: ChunkDataset, index: torch.Tensor, batch_size: int, device,
+              rank: int = 0, world: int = 1) -> dict:
+    """Mean validation losses; with ``world`` ranks each takes every ``world``-th batch and the sums are
+    combined, so the result is the single-process one (up to the order of the float sums)."""
     policy = loss_module.actor_network
     was_training = policy.training
     policy.eval()
     sums, count = {}, 0
-    for i in range(0, index.numel(), batch_size):
+    for j, i in enumerate(range(0, index.numel(), batch_size)):
+        if j % world != rank:
+            continue
         idx = index[i : i + batch_size]
         out = loss_module(dataset.get(idx).to(device))
         for k, v in out.items():
             sums[k] = sums.get(k, 0.0) + float(v) * idx.numel()
         count += idx.numel()
+    if world > 1:
+        parts, sums, count = distributed.all_gather((sums, count)), {}, 0
+        for part_sums, part_count in parts:
+            for k, v in part_sums.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += part_count
     policy.train(was_training)
     return {("loss" if k in TOTAL_LOSS_KEYS else k): v / count for k, v in sums.items()}
 
@@ -381,12 +402,43 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     cfg = TrainConfig(**config) if isinstance(config, dict) else dataclasses.replace(config)
     if data is not None:
         cfg.data = data
+    if distributed.world_size() > 1:
+        cfg = _rank0_config(cfg)
     threads_before = torch.get_num_threads()
     try:
-        with output_lock(cfg.out):
+        with contextlib.ExitStack() as stack:
+            # one writer: rank 0 holds the run's lock (every rank fails if it cannot)
+            distributed.run_on_main(lambda: stack.enter_context(output_lock(cfg.out)) and None)
             return _train(cfg)
     finally:
         torch.set_num_threads(threads_before)
+
+
+def _rank0_config(cfg: TrainConfig) -> TrainConfig:
+    """Every rank trains rank 0's config (its ``--resume`` read the run's settings, which other nodes may not
+    have); an in-memory dataset stays each rank's own."""
+    in_memory = not isinstance(cfg.data, (str, os.PathLike, type(None)))
+    shared = distributed.broadcast_from_main(dataclasses.replace(cfg, data=None) if in_memory else cfg)
+    return dataclasses.replace(shared, data=cfg.data) if in_memory else shared
+
+
+def _restore_rng(rng: dict, gen: torch.Generator, seed: int, rank: int, step: int) -> None:
+    """Rank ``rank`` continues its saved sampler and torch streams; a rank the checkpoint has none for (resumed
+    with more ranks than it was saved with) starts fresh ones seeded from (seed, rank, step)."""
+    saved = [{"sampler": rng["sampler"], "torch": rng["torch"]}, *rng.get("ranks", [])]
+    if rank < len(saved):
+        gen.set_state(saved[rank]["sampler"])
+        torch.set_rng_state(saved[rank]["torch"])
+    else:
+        gen.manual_seed(distributed.rank_seed(seed, rank, "sampler", step))
+        torch.manual_seed(distributed.rank_seed(seed, rank, "torch", step))
+
+
+def _mean_over_ranks(loss: torch.Tensor, loss_td: TensorDictBase) -> dict:
+    """The total loss and the ACT loss parts, averaged over the ranks (one small all-reduce)."""
+    names = ["loss"] + [k for k in ("loss_reconstruction", "loss_kl") if k in loss_td.keys()]
+    values = torch.stack([loss.detach(), *(loss_td[k].detach() for k in names[1:])]).double()
+    return dict(zip(names, distributed.all_reduce_mean(values).tolist()))
 
 
 def _train(cfg: TrainConfig) -> Path:
@@ -397,13 +449,20 @@ def _train(cfg: TrainConfig) -> Path:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
     out = Path(cfg.out)
     ckpt_path = out / CHECKPOINT_NAME
-    resumed = None
-    if ckpt_path.exists():
-        if not cfg.resume:
-            raise FileExistsError(f"{str(ckpt_path)!r} exists: pass resume=True (--resume) or another out dir")
-        resumed = load_checkpoint(ckpt_path)
-    elif cfg.resume:
-        logger.warning("resume: no checkpoint in %s, starting from scratch", out)
+    world, rank = distributed.world_size(), distributed.rank()
+    main = rank == 0
+
+    def find_checkpoint():
+        if ckpt_path.exists():
+            if not cfg.resume:
+                raise FileExistsError(f"{str(ckpt_path)!r} exists: pass resume=True (--resume) or another out dir")
+            return load_checkpoint(ckpt_path)
+        if cfg.resume:
+            logger.warning("resume: no checkpoint in %s, starting from scratch", out)
+        return None
+
+    # rank 0 reads the run directory (the only rank that writes it) and sends the checkpoint to the others
+    resumed = distributed.run_on_main(find_checkpoint)
     saved_threads = (resumed or {}).get("train_config", {}).get("threads") if resumed is not None else None
     if cfg.threads is None:
         cfg.threads = int(saved_threads or torch.get_num_threads())
@@ -443,7 +502,7 @@ def _train(cfg: TrainConfig) -> Path:
             "use a chunk_size <= the episode length"
         )
 
-    device = torch.device(cfg.device)
+    device = distributed.rank_device(cfg.device)
     torch.manual_seed(cfg.seed)
     if resumed is not None:
         sampling = {k: policy_kwargs[k] for k in INFERENCE_ONLY_KWARGS if policy_kwargs.get(k) is not None}
@@ -457,56 +516,80 @@ def _train(cfg: TrainConfig) -> Path:
     loss_module = make_loss(policy)
     optim = _optimizer(policy, cfg)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
+    if rank > 0:  # each rank draws its own batches and dropout masks; rank 0 keeps the single-process streams
+        gen.manual_seed(distributed.rank_seed(cfg.seed, rank, "sampler"))
+        torch.manual_seed(distributed.rank_seed(cfg.seed, rank, "torch"))
     step = 0
     log = {"train": [], "val": []}
     best = math.inf
     if resumed is not None:
         optim.load_state_dict(resumed["optimizer"])
         step = int(resumed["step"])
-        gen.set_state(resumed["rng"]["sampler"])
-        torch.set_rng_state(resumed["rng"]["torch"])
+        _restore_rng(resumed["rng"], gen, cfg.seed, rank, step)
         best = float(resumed.get("best_val", math.inf))
-        if (out / "log.json").exists():
+        if main and (out / "log.json").exists():
             old = json.loads((out / "log.json").read_text())
             log = {k: [e for e in old.get(k, []) if e["step"] <= step] for k in ("train", "val")}
-        logger.info("resumed %s at step %d", ckpt_path, step)
+        if main:
+            logger.info("resumed %s at step %d", ckpt_path, step)
+    # gradients averaged over the ranks in backward (DDP); one process computes the loss directly
+    forward = loss_module if world == 1 else distributed.DataParallelLoss(loss_module, device)
+    if world > 1:
+        log["distributed"] = {"world_size": world, "backend": distributed.backend_for(device),
+                              "batch_size_per_rank": cfg.batch_size, "effective_batch_size": world * cfg.batch_size}
+        if main:
+            logger.info("data-parallel training on %d ranks (%s): batch %d per rank, effective batch %d x %d = %d",
+                        world, distributed.backend_for(device), cfg.batch_size, world, cfg.batch_size,
+                        world * cfg.batch_size)
 
     targets = [keys.ACTION_KEY, keys.ACTION_QVEL] if cfg.preset == "sril" else [keys.ACTION_KEY]
     dataset = ChunkDataset(flat, train_idx, chunk_size=chunk_size, target_keys=targets, obs_keys=policy.in_keys)
     if val_idx.numel() > cfg.val_samples:
         val_idx = val_idx[torch.linspace(0, val_idx.numel() - 1, cfg.val_samples).round().long()]
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(cfg.to_json(), out / "config.json")
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(cfg.to_json(), out / "config.json")
 
     def checkpoint(path: Path, resumable: bool = True) -> None:
+        """Rank 0 writes; a resumable checkpoint is collective (every rank's RNG streams, replica check)."""
         extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir,
                      gains=gains.to_dict())
         if resumable:
-            extra.update(optimizer=optim.state_dict(),
-                         rng={"sampler": gen.get_state(), "torch": torch.get_rng_state()})
-        save_checkpoint(policy_checkpoint(policy, **extra), path)
+            rng = {"sampler": gen.get_state(), "torch": torch.get_rng_state()}
+            if world > 1:
+                streams = distributed.gather_to_main(rng)
+                prints = distributed.check_replicas(policy, step)
+                log.setdefault("replicas", []).append({"step": step, "sha256": prints})
+                rng = dict(streams[0], ranks=streams[1:]) if main else rng
+                extra.update(world_size=world)
+            extra.update(optimizer=optim.state_dict(), rng=rng)
+        if main:
+            save_checkpoint(policy_checkpoint(policy, **extra), path)
 
     def evaluate() -> None:
         nonlocal best
         if val_idx.numel() == 0:
             return
-        val = _validate(loss_module, dataset, val_idx, cfg.batch_size, device)
+        val = _validate(loss_module, dataset, val_idx, cfg.batch_size, device, rank, world)
         log["val"].append({"step": step, **val})
         if val["loss"] < best:
             best = val["loss"]
             checkpoint(out / "best.pt", resumable=False)
-        atomic_write_json(log, out / "log.json")
+        if main:
+            atomic_write_json(log, out / "log.json")
 
     if resumed is None:
         evaluate()
     window: dict[str, list[float]] = {}
     t0 = time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not cfg.progress, dynamic_ncols=True)
+    desc = "train" if world == 1 else f"train [{world} ranks x batch {cfg.batch_size} = {world * cfg.batch_size}]"
+    bar = tqdm(total=cfg.steps, initial=step, desc=desc, disable=not cfg.progress or not main, dynamic_ncols=True)
     while step < cfg.steps:
         batch = dataset.sample(cfg.batch_size, gen).to(device)
-        loss_td = loss_module(batch)
+        loss_td = forward(batch)
         loss = total_loss(loss_td)
-        loss_value = loss.item()
+        reduced = _mean_over_ranks(loss, loss_td) if world > 1 else None
+        loss_value = loss.item() if reduced is None else reduced["loss"]
         if not math.isfinite(loss_value):
             raise NonFiniteError(
                 f"training loss is {loss_value} at step {step + 1} of {out}; stopped (checkpoints written "
@@ -522,10 +605,11 @@ def _train(cfg: TrainConfig) -> Path:
         window.setdefault("grad_norm", []).append(float(grad_norm))
         for k in ("loss_reconstruction", "loss_kl"):
             if k in loss_td.keys():
-                window.setdefault(k, []).append(float(loss_td[k]))
+                window.setdefault(k, []).append(float(loss_td[k]) if reduced is None else reduced[k])
         if step % cfg.log_every == 0 or step == cfg.steps:
+            # samples of every rank: the effective batch is world x batch_size
             entry = {"step": step, **{k: sum(v) / len(v) for k, v in window.items()},
-                     "samples_per_s": len(window["loss"]) * cfg.batch_size / (time.perf_counter() - t0)}
+                     "samples_per_s": len(window["loss"]) * cfg.batch_size * world / (time.perf_counter() - t0)}
             log["train"].append(entry)
             bar.set_postfix(loss=f"{entry['loss']:.4f}")
             window, t0 = {}, time.perf_counter()
@@ -535,13 +619,16 @@ def _train(cfg: TrainConfig) -> Path:
                             val=f"{best:.4f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
             checkpoint(ckpt_path)
-            atomic_write_json(log, out / "log.json")
+            if main:
+                atomic_write_json(log, out / "log.json")
     bar.close()
-    if resumed is not None and int(resumed["step"]) >= cfg.steps:
+    if main and resumed is not None and int(resumed["step"]) >= cfg.steps:
         logger.info("checkpoint already at step %d >= steps=%d, nothing to do", step, cfg.steps)
-    if not ckpt_path.exists():
+    if not distributed.run_on_main(ckpt_path.exists):
         checkpoint(ckpt_path)
-    atomic_write_json(log, out / "log.json")
+    if main:
+        atomic_write_json(log, out / "log.json")
+    distributed.barrier()  # the checkpoint is written when train() returns, on every rank
     return ckpt_path
 
 

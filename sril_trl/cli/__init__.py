@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from sril_trl.errors import UserError
@@ -94,6 +95,7 @@ def error_message(err: BaseException) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exit_:  # --help, or a usage error already printed as one line
@@ -105,7 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(max(1, args.threads or 1))
+    args.argv = argv  # the command line, for the commands that relaunch themselves on several ranks
     command = f"sril {args.command}"
+    if os.environ.get("RANK", "0") != "0":  # a torchrun rank other than 0
+        command += f" [rank {os.environ['RANK']}]"
     try:
         return int(args.func(args) or 0)
     except EXPECTED_ERRORS as err:

@@ -45,6 +45,8 @@ def register(sub) -> None:
     p.add_argument("--offload", type=json_object, default={}, help='JSON SRILOffload kwargs for the sril row')
     p.add_argument("--task-offload", type=json_object, default={},
                    help='JSON per-task SRILOffload kwargs, e.g. \'{"transfer_cube": {"cot": 0.8}}\'')
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="local processes sharing the episodes of every evaluation (sril eval --workers)")
     p.add_argument("--root", default="benchmarks/results")
     p.add_argument("--cache", default="runs/bench", help="datasets and checkpoints")
     p.set_defaults(func=run)
@@ -62,7 +64,7 @@ def config_from_args(args):
         sril_gains=None if args.sril_gains is None else [g.replace(";", ",") for g in args.sril_gains],
         calibrate=args.calibrate,
         calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
-        root=args.root, cache=args.cache,
+        root=args.root, cache=args.cache, workers=args.workers,
     )
 
 

@@ -39,6 +39,9 @@ def register(sub) -> None:
     p.add_argument("--no-calibration", action="store_true",
                    help="sril variant: ignore RUN/calibration.json (sril calibrate) and use the mode's defaults")
     add_sampler_arguments(p)
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="processes on this machine sharing the episodes (each keeps its seed: the same episodes as "
+                   "one process); under torchrun the episodes are shared by its ranks instead")
     p.set_defaults(func=run)
 
 
@@ -65,9 +68,14 @@ def run(args) -> int:
     kwargs = offload_kwargs(args)
     if args.variant == "sril" and not args.no_calibration:
         kwargs = with_calibration(kwargs, args.run, args.task, policy_gains(policy, args.gains))
-    report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
-                      max_steps=args.max_steps, video=args.video, gains=args.gains,
-                      feedforward=args.feedforward, **kwargs)
+    from sril_trl import distributed
+
+    with distributed.process_group("cpu"):  # under torchrun: this rank's share of the episodes
+        report = evaluate(policy, args.task, args.variant, episodes=args.episodes, seed=args.seed,
+                          max_steps=args.max_steps, video=args.video, gains=args.gains,
+                          feedforward=args.feedforward, workers=args.workers, **kwargs)
+    if report is None:  # a torchrun rank other than 0: rank 0 reports
+        return 0
     report["checkpoint"] = str(args.run)
     print(format_summary(report))
     if args.out:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from sril_trl.cli.common import add_gains_argument
+from sril_trl.cli.common import add_gains_argument, positive_int
 from sril_trl.errors import UserError
 from sril_trl.modules import CHECKPOINT_NAME
 
@@ -76,6 +76,10 @@ def register(subparsers) -> None:
                        "dataset's): stock, high, firm or arm=A,gripper=G,damping=D,force=F")
     p.add_argument("--device", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--nproc", type=positive_int, default=1,
+                   help="data-parallel processes on this machine (DDP: gloo on CPU, nccl on CUDA; the effective batch "
+                   "is NPROC x --batch-size); the same as torchrun --standalone --nproc-per-node NPROC -m sril_trl "
+                   "train ..., which also runs on several machines (default 1)")
     p.set_defaults(func=run)
 
 
@@ -126,11 +130,37 @@ def config_from_args(args: argparse.Namespace):
     return TrainConfig(**config)
 
 
+def without_option(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option VALUE`` / ``option=VALUE``.
+
+    Examples:
+        >>> without_option(["--threads", "1", "train", "--nproc", "2", "--steps", "5"], "--nproc")
+        ['--threads', '1', 'train', '--steps', '5']
+    """
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == option:
+            skip = True
+        elif not arg.startswith(option + "="):
+            out.append(arg)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
+    from sril_trl import distributed
     from sril_trl.train import train
 
     config = config_from_args(args)
     if config.data is None:
         raise UserError("--data DIR is required (unless --resume finds a run that names it)")
-    print(train(config))
+    if args.nproc > 1:
+        if distributed.env_world_size() > 1:
+            raise UserError("--nproc starts its own processes; under torchrun leave it out (--nproc-per-node sets them)")
+        return distributed.launch_command(without_option(args.argv, "--nproc"), args.nproc, config.device)
+    with distributed.process_group(config.device):
+        path = train(config)
+        if distributed.is_main():
+            print(path)
     return 0

@@ -103,6 +103,8 @@ class BenchConfig:
     task_offload: dict = field(default_factory=dict)
     root: str = "benchmarks/results"
     cache: str = "runs/bench"
+    #: local processes sharing the episodes of every evaluation (evaluate(..., workers=N))
+    workers: int = 1
     cameras: Sequence[str] = ("top",)
     image_size: Sequence[int] = (120, 160)
 
@@ -191,7 +193,7 @@ def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> Non
 
     if load_calibration(run, task, gains) is None:
         calibrate(load_policy(run, task=task), task, run=run, cots=cfg.calibrate_cots,
-                  episodes=cfg.calibrate_episodes, gains=gains)
+                  episodes=cfg.calibrate_episodes, gains=gains, workers=cfg.workers)
 
 
 def _parse_gains(values) -> list[ServoGains]:
@@ -239,7 +241,7 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
         return json.loads(result_file.read_text())
     policy = load_policy(run, task=task)
     report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, gains=gains,
-                      **_offload_kwargs(cfg, task, mode, run, gains))
+                      workers=cfg.workers, **_offload_kwargs(cfg, task, mode, run, gains))
     report["checkpoint"] = str(run)
     result_file.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(report, result_file)

@@ -62,18 +62,19 @@ def calibrate(
     tolerance: float = 0.02,
     gains=None,
     progress: bool = False,
+    workers: int = 1,
 ) -> dict:
     """Sweep (COT, MCOD) on validation episodes; returns (and, with ``run``, writes) the calibration.
 
     ``policy_calls_mean`` is averaged over all episodes here (not only successful ones), so a setting
-    cannot look cheap by failing early.
+    cannot look cheap by failing early. ``workers``: local processes per evaluation (``evaluate(..., workers)``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if 1.0 not in [float(c) for c in cots]:
         cots = (1.0, *cots)  # never offloads: always admissible
     gains = policy_gains(policy, gains)
-    common = dict(episodes=episodes, seed=seed, gains=gains, progress=progress)
+    common = dict(episodes=episodes, seed=seed, gains=gains, progress=progress, workers=workers)
     start = time.perf_counter()
     ref = evaluate(policy, task, "act_te", **common)
     reference = {"success_rate": ref["summary"]["success_rate"], "policy_calls_mean": _calls(ref)}

@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 from tqdm.auto import tqdm
 
-from sril_trl import keys
+from sril_trl import distributed, keys
 from sril_trl.errors import UserError
 from sril_trl.envs import ServoGains, get_task, make_env
 from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
@@ -148,8 +148,9 @@ def evaluate(
     progress: bool = True,
     gains=None,
     feedforward: bool = False,
+    workers: int = 1,
     **offload_kwargs,
-) -> dict:
+) -> dict | None:
     """Evaluate ``policy`` on ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``).
 
     ``gains``: the servos (:class:`~sril_trl.envs.control.ServoGains`), default the policy's own
@@ -161,9 +162,20 @@ def evaluate(
 
     An episode whose rollout raises fails alone (``error`` in its entry); when every episode raises,
     :class:`EvaluationError` (with the first error) is raised instead of a report.
+
+    Sharded: ``workers=N`` runs the episodes on N local processes
+    (:func:`~sril_trl.evaluation.sharded.evaluate_on_workers`); inside a ``torch.distributed`` job (``torchrun``)
+    every rank calls this, runs every world-size-th seed and rank 0 returns the report of all of them (the
+    others None). Each episode keeps its seed, so the episodes are those of a serial run.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    if workers != 1:
+        from sril_trl.evaluation.sharded import evaluate_on_workers
+
+        return evaluate_on_workers(workers, policy, task, variant, episodes=episodes, seed=seed,
+                                   max_steps=max_steps, video=video, progress=progress, gains=gains,
+                                   feedforward=feedforward, **offload_kwargs)
     task_obj = get_task(task)
     policy_task = getattr(policy, "task", None)
     if policy_task is not None and policy_task != task:
@@ -175,7 +187,9 @@ def evaluate(
                         **offload_kwargs)
     timed = TimedPolicy(policy.eval())
     results = []
-    bar = tqdm(range(episodes), desc=f"eval {task} {variant}", disable=not progress)
+    share = f" (rank 0 of {distributed.world_size()})" if distributed.world_size() > 1 else ""
+    bar = tqdm(distributed.shard(range(episodes)), desc=f"eval {task} {variant}{share}",
+               disable=not progress or not distributed.is_main())
     for i in bar:
         result, rollout = run_episode(env, timed, seed + i)
         results.append(result)
@@ -184,6 +198,11 @@ def evaluate(
         bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
     offload = env.transform.config
     env.close()
+    if distributed.world_size() > 1:  # every rank's episodes, in seed order, on rank 0
+        shares = distributed.gather_to_main(results)
+        if shares is None:
+            return None
+        results = sorted((r for part in shares for r in part), key=lambda r: r.seed)
     if all(r.error is not None for r in results):
         raise EvaluationError(
             f"all {episodes} evaluation episodes of {task}/{variant} failed with an error; the first "

@@ -1,0 +1,238 @@
+"""torch.distributed: 2-rank DDP training (one writer, equal replicas, averaged gradients, resume on any number
+of ranks), sharded evaluation equal to the serial one episode by episode, and the launch errors."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+
+from sril_trl import distributed, keys
+from sril_trl.data.synthetic import synthetic_dataset
+from sril_trl.errors import DistributedError
+from sril_trl.evaluation import evaluate
+from sril_trl.modules import compute_stats, load_checkpoint, load_policy, make_loss, make_policy, total_loss
+from sril_trl.modules.normalization import STATE_KEYS, TARGET_KEYS
+from sril_trl.train import ChunkDataset, TrainConfig, train
+
+TINY = dict(steps=3, batch_size=4, chunk_size=4, d_model=16, lr=1e-3, policy={"nheads": 2, "enc_layers": 1},
+            eval_every=2, ckpt_every=1, log_every=1, progress=False)
+CORES = len(os.sched_getaffinity(0))
+
+
+def tiny_data():
+    return synthetic_dataset([14, 16, 12], seed=5)
+
+
+def _train_rank(cfg: TrainConfig, record_dir: str) -> str:
+    """One rank: train, recording every file this rank writes, and this rank's final weights."""
+    import sril_trl.train as train_module
+
+    me = distributed.rank()
+    writes = []
+    save, write_json = train_module.save_checkpoint, train_module.atomic_write_json
+    train_module.save_checkpoint = lambda ckpt, path: (writes.append(Path(path).name), save(ckpt, path))[1]
+    train_module.atomic_write_json = lambda obj, path: (writes.append(Path(path).name), write_json(obj, path))[1]
+    try:
+        path = train(cfg)
+    finally:
+        train_module.save_checkpoint, train_module.atomic_write_json = save, write_json
+    Path(record_dir, f"rank{me}.json").write_text(json.dumps({"writes": writes, "world": distributed.world_size()}))
+    return str(path)
+
+
+def _weights_rank(cfg: TrainConfig, record_dir: str) -> None:
+    """One rank: train and save this rank's final state dict (to compare with uninterrupted runs)."""
+    import sril_trl.train as train_module
+
+    grabbed = {}
+    make = train_module.make_policy
+    train_module.make_policy = lambda *a, **k: grabbed.setdefault("policy", make(*a, **k))
+    try:
+        train(cfg)
+    finally:
+        train_module.make_policy = make
+    torch.save(grabbed["policy"].state_dict(), Path(record_dir, f"weights{distributed.rank()}.pt"))
+
+
+def test_two_ranks_train_with_one_writer_equal_replicas_and_resume_on_one(tmp_path):
+    run, record = tmp_path / "run", tmp_path / "record"
+    record.mkdir()
+    cfg = TrainConfig(data=tiny_data(), preset="act", out=str(run), **TINY)
+    assert distributed.launch(_train_rank, cfg, str(record), nproc=2, start_method="fork") == str(run / "checkpoint.pt")
+    ranks = [json.loads((record / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["world"] == ranks[1]["world"] == 2
+    assert ranks[1]["writes"] == []  # rank 0 alone writes the run directory
+    assert {"checkpoint.pt", "best.pt", "log.json", "config.json"} <= set(ranks[0]["writes"])
+    log = json.loads((run / "log.json").read_text())
+    assert log["distributed"] == {"world_size": 2, "backend": "gloo", "batch_size_per_rank": 4,
+                                  "effective_batch_size": 8}
+    # the replicas' weights after every step (ckpt_every=1), and the saved weights are those replicas
+    assert [e["step"] for e in log["replicas"]] == [1, 2, 3]
+    assert all(e["sha256"][0] == e["sha256"][1] for e in log["replicas"])
+    assert distributed.fingerprint(load_policy(run)) == log["replicas"][-1]["sha256"][0]
+    ckpt = load_checkpoint(run / "checkpoint.pt")
+    assert ckpt["step"] == 3 and ckpt["world_size"] == 2 and len(ckpt["rng"]["ranks"]) == 1
+    assert not torch.equal(ckpt["rng"]["sampler"], ckpt["rng"]["ranks"][0]["sampler"])  # own batch streams
+    # a single-process resume continues the run (rank 0's streams)
+    train(TrainConfig(data=tiny_data(), preset="act", out=str(run), **{**TINY, "steps": 5}, resume=True))
+    assert load_checkpoint(run / "checkpoint.pt")["step"] == 5
+    assert [e["step"] for e in json.loads((run / "log.json").read_text())["train"]] == [1, 2, 3, 4, 5]
+
+
+def test_a_two_rank_resume_is_the_uninterrupted_run_and_any_rank_count_resumes(tmp_path):
+    def cfg(name, steps, **kw):
+        return TrainConfig(data=tiny_data(), preset="sril", out=str(tmp_path / name), **{**TINY, "steps": steps}, **kw)
+
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    whole.mkdir(), part.mkdir()
+    distributed.launch(_weights_rank, cfg("a", 4), str(whole), nproc=2, start_method="fork")
+    distributed.launch(_weights_rank, cfg("b", 2), str(part), nproc=2, start_method="fork")
+    distributed.launch(_weights_rank, cfg("b", 4, resume=True), str(part), nproc=2, start_method="fork")
+    for r in (0, 1):
+        a, b = torch.load(whole / f"weights{r}.pt"), torch.load(part / f"weights{r}.pt")
+        assert all(torch.equal(a[k], b[k]) for k in a)  # bit-exact, like a single-process resume
+    # a single-process checkpoint resumed on two ranks: rank 1 starts a fresh stream, the run goes on
+    train(cfg("c", 2))
+    distributed.launch(_weights_rank, cfg("c", 3, resume=True), str(part), nproc=2, start_method="fork")
+    assert load_checkpoint(tmp_path / "c" / "checkpoint.pt")["step"] == 3
+
+
+def _gradients(preset: str) -> tuple[bool, bool]:
+    """One rank: DDP gradients vs this rank's own (no DDP) on its own batch, gathered and averaged."""
+    data = tiny_data()
+    targets = [keys.ACTION_KEY, keys.ACTION_QVEL] if preset == "sril" else [keys.ACTION_KEY]
+    torch.manual_seed(0)
+    stats = compute_stats(data.select(*[k for k in (*TARGET_KEYS, *STATE_KEYS) if k in data.keys(True)]))
+    policy = make_policy(preset, chunk_size=4, d_model=16, nheads=2, enc_layers=1, dropout=0.0, stats=stats)
+    loss = make_loss(policy)
+    ds = ChunkDataset(data, torch.arange(data.shape[0]), chunk_size=4, target_keys=targets, obs_keys=policy.in_keys)
+    batch = ds.sample(4, torch.Generator().manual_seed(distributed.rank()))
+    ddp = distributed.DataParallelLoss(loss, "cpu")  # before any backward through the loss, as train() does
+    torch.manual_seed(7)  # the same latent / noise draws with and without DDP
+    total_loss(loss(batch)).backward()  # this rank's own gradients (no forward through DDP: no reduction)
+    local = [p.grad.clone() for p in policy.parameters()]
+    policy.zero_grad()
+    torch.manual_seed(7)
+    total_loss(ddp(batch)).backward()
+    mean = [torch.stack(g).mean(0) for g in zip(*distributed.all_gather(local))]
+    averaged = all(torch.allclose(p.grad, m, atol=1e-6) for p, m in zip(policy.parameters(), mean))
+    differ = any(not torch.allclose(g, m) for g, m in zip(local, mean))  # the ranks' batches differ
+    return averaged, differ
+
+
+@pytest.mark.parametrize("preset", ["sril", "act", "diffusion"])
+def test_ddp_averages_the_ranks_gradients(preset):
+    assert distributed.launch(_gradients, preset, nproc=2, start_method="fork") == (True, True)
+
+
+def _policy():
+    return make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="transfer_cube").eval()
+
+
+TIMINGS = ("wall_s", "loop_time_s")
+
+
+def _without_timings(report):
+    episodes = [{k: v for k, v in e.items() if k not in TIMINGS} for e in report["episodes"]]
+    summary = {k: v for k, v in report["summary"].items() if k not in ("wall_s", "loop_time_s")}
+    return {**report, "episodes": episodes, "summary": summary}
+
+
+@pytest.mark.parametrize("variant", ["act_te", "sril"])
+def test_sharded_evaluation_is_the_serial_one_episode_by_episode(variant):
+    policy = _policy()
+    kwargs = dict(episodes=5, seed=200, max_steps=12, progress=False)
+    serial = evaluate(policy, "transfer_cube", variant, **kwargs)
+    sharded = evaluate(policy, "transfer_cube", variant, workers=2, **kwargs)
+    assert _without_timings(sharded) == _without_timings(serial)
+    assert [e["seed"] for e in sharded["episodes"]] == list(range(200, 205))
+    assert len({e["cor_mean"] for e in serial["episodes"]}) == 5  # the seeds matter: a real comparison
+
+
+def test_sharded_evaluation_of_a_stochastic_policy_keeps_each_episodes_seed():
+    policy = make_policy("diffusion", chunk_size=4, d_model=16, nheads=2, enc_layers=1, task="transfer_cube",
+                         inference_steps=2).eval()
+    kwargs = dict(episodes=3, seed=7, max_steps=8, progress=False)
+    serial = evaluate(policy, "transfer_cube", "act_te", **kwargs)
+    assert _without_timings(evaluate(policy, "transfer_cube", "act_te", workers=2, **kwargs)) == _without_timings(serial)
+
+
+def test_sharding_start_methods_and_refusals(monkeypatch):
+    from sril_trl.evaluation.sharded import start_method_for
+
+    pixels = make_policy("act", obs="pixels", chunk_size=3, d_model=16, nheads=2, enc_layers=1, image_size=(24, 32))
+    assert start_method_for(_policy()) == "fork"  # renders nothing
+    assert start_method_for(_policy(), video="ep.mp4") == start_method_for(pixels) == "spawn"
+    with pytest.raises(DistributedError) as err:
+        evaluate(_policy(), "transfer_cube", "act_te", episodes=2, workers=CORES + 1, progress=False)
+    assert str(err.value) == (f"workers {CORES + 1} exceeds the {CORES} CPU cores this process may use; use at "
+                              f"most {CORES} (one single-threaded process per core)")
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    with pytest.raises(DistributedError, match="^workers=2 inside a torch.distributed job: the evaluation already "
+                                               "shards over its 4 ranks; leave workers at 1$"):
+        evaluate(_policy(), "transfer_cube", "act_te", episodes=2, workers=2, progress=False)
+
+
+def _fails_on_rank_one(message: str) -> int:
+    if distributed.rank() == 1:
+        raise FileNotFoundError(message)
+    distributed.barrier()  # waits for rank 1, which never comes: the launcher stops this rank
+    return 0
+
+
+def test_launch_reraises_the_failing_ranks_error():
+    with pytest.raises(FileNotFoundError, match="^no such demo$"):
+        distributed.launch(_fails_on_rank_one, "no such demo", nproc=2, start_method="fork")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_a_failed_rendezvous_is_one_clear_error(monkeypatch, rank):
+    port = _free_port()
+    for name, value in {"WORLD_SIZE": "2", "RANK": str(rank), "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port),
+                        distributed.RENDEZVOUS_TIMEOUT_ENV: "0.5"}.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.delenv("TORCHELASTIC_USE_AGENT_STORE", raising=False)
+    with pytest.raises(DistributedError) as err:
+        with distributed.process_group("cpu"):
+            pass
+    assert str(err.value) == (
+        f"rendezvous failed: rank {rank} of 2 could not meet the other ranks at 127.0.0.1:{port} within 0.5 s; "
+        "start every rank with the same endpoint (torchrun --rdzv-endpoint or MASTER_ADDR/MASTER_PORT), reachable "
+        "from every node and not used by another job (SRIL_RENDEZVOUS_TIMEOUT sets the wait)")
+    assert not distributed.is_initialized()
+
+
+def test_sril_train_nproc_launches_itself_without_the_flag(monkeypatch, tmp_path, capsys):
+    from sril_trl.cli import main
+    from sril_trl.data import save_demos
+
+    demos = tmp_path / "demos"
+    save_demos(tiny_data(), demos, {"task": "transfer_cube", "obs": "state"})
+    launched = {}
+    monkeypatch.setattr(distributed, "launch_command",
+                        lambda argv, nproc, device: launched.update(argv=argv, nproc=nproc, device=device) or 0)
+    argv = ["--threads", "1", "train", "--data", str(demos), "--nproc", "2", "--steps", "3", "--out", str(tmp_path / "r")]
+    assert main(argv) == 0
+    assert launched == {"argv": ["--threads", "1", "train", "--data", str(demos), "--steps", "3", "--out",
+                                 str(tmp_path / "r")], "nproc": 2, "device": "cpu"}
+    monkeypatch.undo()
+    assert main(["train", "--data", str(demos), "--nproc", str(CORES + 1), "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"sril train: --nproc {CORES + 1} exceeds the {CORES} CPU cores this process may use; use at most {CORES} "
+        "(one single-threaded process per core)")
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    assert main(["train", "--data", str(demos), "--nproc", "2", "--out", str(tmp_path / "r")]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "sril train [rank 1]: --nproc starts its own processes; under torchrun leave it out (--nproc-per-node "
+        "sets them)")
