@@ -1,5 +1,5 @@
-"""torch.distributed plumbing: joining a ``torchrun`` job, rank seeding, collectives on Python objects, DDP
-around a loss, and a local launcher (torch's elastic agent, the one ``torchrun`` runs).
+"""torch.distributed plumbing: joining a ``torchrun`` job, rank seeding, collectives on Python objects and DDP
+around a loss.
 
 Without a process group every helper is the single-process identity (world size 1, rank 0: ``shard`` keeps
 everything, ``gather_to_main`` returns ``[obj]``, ``run_on_main`` just calls), so code written with them runs
@@ -8,9 +8,7 @@ unchanged in one process.
 - :func:`process_group` joins the job that ``torchrun`` (or ``RANK``/``WORLD_SIZE``/``MASTER_ADDR``/
   ``MASTER_PORT``) describes: backend gloo on CPU, nccl on CUDA (one GPU per local rank). A rendezvous that
   does not complete within ``SRIL_RENDEZVOUS_TIMEOUT`` seconds (default 300) is a :class:`DistributedError`.
-- :func:`launch` runs a function on N local ranks and returns rank 0's result (the exception of the rank that
-  failed first is re-raised as it was); :func:`launch_command` runs ``python -m sril_trl ...`` on N local ranks
-  (``sril train --nproc N``).
+- Starting N local ranks (``sril train --nproc``, ``evaluate(..., workers=N)``) is :mod:`sril_trl.launcher`'s.
 
 Examples:
     >>> from sril_trl import distributed
@@ -22,10 +20,6 @@ Examples:
     (['x'], 3)
     >>> distributed.rank_seed(0, 1, "sampler") == distributed.rank_seed(0, 1, "sampler") != distributed.rank_seed(0, 2, "sampler")
     True
-    >>> distributed.check_local_processes(10_000, "cpu", "--nproc")
-    Traceback (most recent call last):
-    ...
-    sril_trl.errors.DistributedError: --nproc 10000 exceeds the ... CPU cores this process may use; use at most ... (one single-threaded process per core)
 """
 from __future__ import annotations
 
@@ -34,12 +28,7 @@ import hashlib
 import logging
 import os
 import pickle
-import sys
-import tempfile
-import time
-import uuid
 from datetime import timedelta
-from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import torch
@@ -50,7 +39,7 @@ from sril_trl.errors import DistributedError
 __all__ = ["DistributedError", "is_initialized", "world_size", "rank", "local_rank", "is_main", "env_world_size",
            "process_group", "backend_for", "rank_device", "rank_seed", "shard", "gather_to_main", "all_gather",
            "broadcast_from_main", "run_on_main", "all_reduce_mean", "barrier", "fingerprint", "check_replicas",
-           "DataParallelLoss", "available_processes", "check_local_processes", "launch", "launch_command"]
+           "DataParallelLoss", "picklable_error"]
 
 logger = logging.getLogger(__name__)
 
@@ -222,7 +211,7 @@ def run_on_main(fn: Callable[[], Any]) -> Any:
         try:
             outcome = ("ok", fn())
         except Exception as err:  # noqa: BLE001 - re-raised below, on every rank
-            outcome = ("error", _picklable(err))
+            outcome = ("error", picklable_error(err))
     kind, value = broadcast_from_main(outcome)
     if kind == "error":
         raise value
@@ -262,7 +251,8 @@ def check_replicas(module: torch.nn.Module, step: int) -> list[str]:
     return prints
 
 
-def _picklable(err: BaseException) -> BaseException:
+def picklable_error(err: BaseException) -> BaseException:
+    """``err`` if it survives pickling (to be sent to another rank), else a :class:`DistributedError` with its text."""
     try:
         pickle.loads(pickle.dumps(err))
         return err
@@ -303,145 +293,3 @@ class _LossForward(torch.nn.Module):
 
     def forward(self, batch):
         return self.loss_module(batch)
-
-
-# -- local launches -----------------------------------------------------------------------------------
-
-
-def available_processes(device="cpu") -> int:
-    """How many ranks this machine runs side by side: one per usable CPU core, or one per GPU."""
-    if torch.device(device).type == "cuda":
-        return torch.cuda.device_count()
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-def check_local_processes(n: int, device="cpu", option: str = "--nproc") -> None:
-    """:class:`DistributedError` unless ``n`` ranks fit this machine (:func:`available_processes`)."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise DistributedError(f"{option} must be an integer >= 1, got {n!r}")
-    limit = available_processes(device)
-    if n > limit:
-        if torch.device(device).type == "cuda":
-            raise DistributedError(f"{option} {n} exceeds the {limit} CUDA device(s) of this machine; use at most "
-                                   f"{limit} (one process per GPU)")
-        raise DistributedError(f"{option} {n} exceeds the {limit} CPU cores this process may use; use at most {limit} "
-                               "(one single-threaded process per core)")
-
-
-def _launch_config(nproc: int, start_method: str):
-    from torch.distributed.launcher.api import LaunchConfig
-
-    # torchrun --standalone: a c10d rendezvous on a free local port
-    return LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=nproc, run_id=f"sril-{uuid.uuid4().hex[:12]}",
-                        rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, monitor_interval=0.05,
-                        start_method=start_method)
-
-
-@contextlib.contextmanager
-def _quiet_launcher() -> Iterator[None]:
-    """The elastic agent logs each failed rank's traceback; the launcher re-raises the error itself."""
-    if logger.isEnabledFor(logging.DEBUG):
-        yield
-        return
-    names = [n for n in list(logging.root.manager.loggerDict)
-             if n.startswith(("torch.distributed.elastic", "torch.multiprocessing"))]
-    names += ["torch.distributed.elastic", "torch.multiprocessing"]
-    saved = {n: logging.getLogger(n).level for n in names}
-    for n in names:
-        logging.getLogger(n).setLevel(logging.CRITICAL)
-    try:
-        yield
-    finally:
-        for n, level in saved.items():
-            logging.getLogger(n).setLevel(level)
-
-
-def _run_rank(fn: Callable, args: tuple, device, error_dir: str, forked: bool) -> Any:
-    """One launched rank: one torch thread, the job's process group, ``fn(*args)``; an exception is saved for
-    the launcher (which re-raises the first one) before the rank fails."""
-    torch.set_num_threads(1)
-    if forked:  # a lock held by one of the parent's threads at fork time would never be released here
-        from tqdm import tqdm
-        from tqdm.std import TqdmDefaultWriteLock
-
-        tqdm.set_lock(TqdmDefaultWriteLock())
-    saved = False
-    try:
-        with process_group(device):
-            try:
-                return fn(*args)
-            except BaseException as err:
-                # saved before leaving the group: the other ranks see this one go only after
-                saved = _save_error(error_dir, err)
-                raise
-    except BaseException as err:
-        if not saved:
-            _save_error(error_dir, err)
-        raise
-
-
-def _save_error(error_dir: str, err: BaseException) -> bool:
-    with contextlib.suppress(Exception):
-        path = Path(error_dir) / f"rank{os.environ.get('RANK', '0')}.pkl"
-        path.write_bytes(pickle.dumps((time.time(), _picklable(err))))
-    return True
-
-
-def _first_error(error_dir: str, failure) -> BaseException:
-    found = []
-    for path in Path(error_dir).glob("rank*.pkl"):
-        with contextlib.suppress(Exception):
-            found.append(pickle.loads(path.read_bytes()))
-    if found:  # the earliest is the cause; later ones are ranks that lost their peers
-        return min(found, key=lambda item: item[0])[1]
-    ranks = sorted(failure.failures)
-    first = failure.failures[ranks[0]]
-    how = f"signal {first.signal_name()}" if first.exitcode < 0 else f"exit code {first.exitcode}"
-    return DistributedError(f"rank {ranks[0]} of the local launch failed ({how}) without an error message")
-
-
-def launch(fn: Callable, *args, nproc: int, device="cpu", start_method: str = "spawn") -> Any:
-    """Run ``fn(*args)`` on ``nproc`` local ranks (each in a process group of them, one torch thread) and return
-    rank 0's result. Started by torch's elastic agent, as ``torchrun --standalone`` does.
-
-    ``start_method="fork"`` starts in milliseconds but is only safe for work that does not render (an EGL
-    context does not survive a fork); ``"spawn"`` re-imports everything (seconds). The exception of the rank that
-    failed first is re-raised here; the other ranks are stopped.
-    """
-    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
-    from torch.distributed.elastic.rendezvous import RendezvousError
-    from torch.distributed.launcher.api import elastic_launch
-
-    check_local_processes(nproc, device, "nproc")
-    with tempfile.TemporaryDirectory(prefix="sril_launch_") as error_dir, _quiet_launcher():
-        try:
-            results = elastic_launch(_launch_config(nproc, start_method), _run_rank)(
-                fn, args, str(device), error_dir, start_method == "fork")
-        except ChildFailedError as failure:
-            raise _first_error(error_dir, failure) from None
-        except RendezvousError as err:
-            raise DistributedError(f"rendezvous failed: the {nproc} local ranks did not meet: {err}") from None
-    return results[0]
-
-
-def launch_command(argv: Sequence[str], nproc: int, device="cpu") -> int:
-    """Run ``python -m sril_trl ARGV`` on ``nproc`` local ranks (``torchrun --standalone --nproc-per-node
-    NPROC -m sril_trl ARGV``); returns 0, or 2 when a rank reported an error (printed by that rank)."""
-    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
-    from torch.distributed.elastic.rendezvous import RendezvousError
-    from torch.distributed.launcher.api import elastic_launch
-
-    check_local_processes(nproc, device)
-    with _quiet_launcher():
-        try:
-            elastic_launch(_launch_config(nproc, "spawn"), sys.executable)("-m", "sril_trl", *argv)
-        except ChildFailedError as failure:
-            codes = {r: f.exitcode for r, f in failure.failures.items()}
-            if 2 in codes.values():  # a one-line error, already printed by the rank
-                return 2
-            r = min(codes)
-            raise DistributedError(f"rank {r} of {nproc} failed with exit code {codes[r]} (its output is above); "
-                                   "the other ranks were stopped") from None
-        except RendezvousError as err:
-            raise DistributedError(f"rendezvous failed: the {nproc} local ranks did not meet: {err}") from None
-    return 0

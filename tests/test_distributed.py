@@ -2,15 +2,17 @@
 of ranks), sharded evaluation equal to the serial one episode by episode, and the launch errors."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import signal
 import socket
 from pathlib import Path
 
 import pytest
 import torch
 
-from sril_trl import distributed, keys
+from sril_trl import distributed, keys, launcher
 from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.errors import DistributedError
 from sril_trl.evaluation import evaluate
@@ -62,7 +64,7 @@ def test_two_ranks_train_with_one_writer_equal_replicas_and_resume_on_one(tmp_pa
     run, record = tmp_path / "run", tmp_path / "record"
     record.mkdir()
     cfg = TrainConfig(data=tiny_data(), preset="act", out=str(run), **TINY)
-    assert distributed.launch(_train_rank, cfg, str(record), nproc=2, start_method="fork") == str(run / "checkpoint.pt")
+    assert launcher.launch(_train_rank, cfg, str(record), nproc=2, start_method="fork") == str(run / "checkpoint.pt")
     ranks = [json.loads((record / f"rank{r}.json").read_text()) for r in (0, 1)]
     assert ranks[0]["world"] == ranks[1]["world"] == 2
     assert ranks[1]["writes"] == []  # rank 0 alone writes the run directory
@@ -89,15 +91,15 @@ def test_a_two_rank_resume_is_the_uninterrupted_run_and_any_rank_count_resumes(t
 
     whole, part = tmp_path / "whole", tmp_path / "part"
     whole.mkdir(), part.mkdir()
-    distributed.launch(_weights_rank, cfg("a", 4), str(whole), nproc=2, start_method="fork")
-    distributed.launch(_weights_rank, cfg("b", 2), str(part), nproc=2, start_method="fork")
-    distributed.launch(_weights_rank, cfg("b", 4, resume=True), str(part), nproc=2, start_method="fork")
+    launcher.launch(_weights_rank, cfg("a", 4), str(whole), nproc=2, start_method="fork")
+    launcher.launch(_weights_rank, cfg("b", 2), str(part), nproc=2, start_method="fork")
+    launcher.launch(_weights_rank, cfg("b", 4, resume=True), str(part), nproc=2, start_method="fork")
     for r in (0, 1):
         a, b = torch.load(whole / f"weights{r}.pt"), torch.load(part / f"weights{r}.pt")
         assert all(torch.equal(a[k], b[k]) for k in a)  # bit-exact, like a single-process resume
     # a single-process checkpoint resumed on two ranks: rank 1 starts a fresh stream, the run goes on
     train(cfg("c", 2))
-    distributed.launch(_weights_rank, cfg("c", 3, resume=True), str(part), nproc=2, start_method="fork")
+    launcher.launch(_weights_rank, cfg("c", 3, resume=True), str(part), nproc=2, start_method="fork")
     assert load_checkpoint(tmp_path / "c" / "checkpoint.pt")["step"] == 3
 
 
@@ -126,7 +128,7 @@ def _gradients(preset: str) -> tuple[bool, bool]:
 
 @pytest.mark.parametrize("preset", ["sril", "act", "diffusion"])
 def test_ddp_averages_the_ranks_gradients(preset):
-    assert distributed.launch(_gradients, preset, nproc=2, start_method="fork") == (True, True)
+    assert launcher.launch(_gradients, preset, nproc=2, start_method="fork") == (True, True)
 
 
 def _policy():
@@ -185,8 +187,11 @@ def _fails_on_rank_one(message: str) -> int:
 
 
 def test_launch_reraises_the_failing_ranks_error():
+    handlers = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)]
     with pytest.raises(FileNotFoundError, match="^no such demo$"):
-        distributed.launch(_fails_on_rank_one, "no such demo", nproc=2, start_method="fork")
+        launcher.launch(_fails_on_rank_one, "no such demo", nproc=2, start_method="fork")
+    # the elastic agent's signal handlers are gone: Ctrl-C is a KeyboardInterrupt again
+    assert [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)] == handlers
 
 
 def _free_port() -> int:
@@ -219,7 +224,7 @@ def test_sril_train_nproc_launches_itself_without_the_flag(monkeypatch, tmp_path
     demos = tmp_path / "demos"
     save_demos(tiny_data(), demos, {"task": "transfer_cube", "obs": "state"})
     launched = {}
-    monkeypatch.setattr(distributed, "launch_command",
+    monkeypatch.setattr(launcher, "launch_command",
                         lambda argv, nproc, device: launched.update(argv=argv, nproc=nproc, device=device) or 0)
     argv = ["--threads", "1", "train", "--data", str(demos), "--nproc", "2", "--steps", "3", "--out", str(tmp_path / "r")]
     assert main(argv) == 0
@@ -236,3 +241,19 @@ def test_sril_train_nproc_launches_itself_without_the_flag(monkeypatch, tmp_path
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         "sril train [rank 1]: --nproc starts its own processes; under torchrun leave it out (--nproc-per-node "
         "sets them)")
+
+
+def test_bench_evaluates_every_row_on_its_workers(tmp_path):
+    from sril_trl.cli import build_parser
+    from sril_trl.cli.bench import config_from_args
+    from sril_trl.envs import ServoGains
+    from sril_trl.evaluation.bench import _evaluate_row
+    from sril_trl.modules import policy_checkpoint, save_checkpoint
+
+    cfg = config_from_args(build_parser().parse_args(["bench", "--workers", "2", "--episodes", "2"]))
+    assert cfg.workers == 2
+    run = tmp_path / "run"
+    save_checkpoint(policy_checkpoint(_policy()), run / "checkpoint.pt")
+    rows = [_evaluate_row(c, "transfer_cube", "act_chunk", 0, run, ServoGains.resolve("stock"), tmp_path / f"{c.workers}.json")
+            for c in (cfg, dataclasses.replace(cfg, workers=1))]
+    assert _without_timings(rows[0]) == _without_timings(rows[1]) and rows[0]["summary"]["episodes"] == 2

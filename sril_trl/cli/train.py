@@ -149,7 +149,7 @@ def without_option(argv: list[str], option: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sril_trl import distributed
+    from sril_trl import distributed, launcher
     from sril_trl.train import train
 
     config = config_from_args(args)
@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     if args.nproc > 1:
         if distributed.env_world_size() > 1:
             raise UserError("--nproc starts its own processes; under torchrun leave it out (--nproc-per-node sets them)")
-        return distributed.launch_command(without_option(args.argv, "--nproc"), args.nproc, config.device)
+        return launcher.launch_command(without_option(args.argv, "--nproc"), args.nproc, config.device)
     with distributed.process_group(config.device):
         path = train(config)
         if distributed.is_main():

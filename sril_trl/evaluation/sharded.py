@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 
-from sril_trl import distributed
+from sril_trl import distributed, launcher
 
 __all__ = ["evaluate_on_workers", "start_method_for"]
 
@@ -48,7 +48,7 @@ def evaluate_on_workers(workers: int, policy, task: str, variant: str, **kwargs)
     processes (one torch thread each); returns the report of all the episodes.
 
     Refused inside a ``torch.distributed`` job (the evaluation shards over its ranks already) and beyond the
-    machine's cores (:func:`~sril_trl.distributed.check_local_processes`).
+    machine's cores (:func:`~sril_trl.launcher.check_local_processes`).
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")
@@ -58,7 +58,7 @@ def evaluate_on_workers(workers: int, policy, task: str, variant: str, **kwargs)
         raise distributed.DistributedError(
             f"workers={workers} inside a torch.distributed job: the evaluation already shards over its "
             f"{max(distributed.world_size(), distributed.env_world_size())} ranks; leave workers at 1")
-    distributed.check_local_processes(workers, "cpu", "workers")
+    launcher.check_local_processes(workers, "cpu", "workers")
     method = start_method_for(policy, kwargs.get("video"))
     logger.debug("evaluating %s/%s on %d %sed workers", task, variant, workers, method)
-    return distributed.launch(_evaluate_rank, policy, task, variant, kwargs, nproc=workers, start_method=method)
+    return launcher.launch(_evaluate_rank, policy, task, variant, kwargs, nproc=workers, start_method=method)
