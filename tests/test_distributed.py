@@ -257,3 +257,20 @@ def test_bench_evaluates_every_row_on_its_workers(tmp_path):
     rows = [_evaluate_row(c, "transfer_cube", "act_chunk", 0, run, ServoGains.resolve("stock"), tmp_path / f"{c.workers}.json")
             for c in (cfg, dataclasses.replace(cfg, workers=1))]
     assert _without_timings(rows[0]) == _without_timings(rows[1]) and rows[0]["summary"]["episodes"] == 2
+
+
+def test_sril_eval_on_two_ranks_and_on_two_workers_writes_the_serial_report(tmp_path):
+    from sril_trl.cli import main
+    from sril_trl.modules import policy_checkpoint, save_checkpoint
+
+    run = tmp_path / "run"
+    save_checkpoint(policy_checkpoint(_policy()), run / "checkpoint.pt")
+    argv = ["eval", "--run", str(run), "--task", "transfer_cube", "--variant", "act_te", "--episodes", "3",
+            "--max-steps", "10", "--out"]
+    assert main([*argv, str(tmp_path / "serial.json")]) == 0
+    # as `torchrun --nproc-per-node 2 -m sril_trl -- eval ...`: every rank runs the command, rank 0 reports
+    assert launcher.launch(main, [*argv, str(tmp_path / "ranks.json")], nproc=2, start_method="fork") == 0
+    assert main([*argv, str(tmp_path / "workers.json"), "--workers", "2"]) == 0
+    serial = _without_timings(json.loads((tmp_path / "serial.json").read_text()))
+    for name in ("ranks", "workers"):
+        assert _without_timings(json.loads((tmp_path / f"{name}.json").read_text())) == serial
