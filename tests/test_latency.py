@@ -458,6 +458,20 @@ def test_latency_sweep_cli(tmp_path, capsys):
     assert code == 0 and "| ACT | async | 1 |" in out and "| ACT | async | 0 |" in out
     rows = json.loads((tmp_path / "results" / "cli" / "summary.json").read_text())["rows"]
     assert [(r["variant"], r["execution"], r["delay"]) for r in rows] == [("act_te", "async", 0), ("act_te", "async", 1)]
+    # --workers shares each evaluation's episodes between processes: the same episodes as the serial run
+    assert main(["latency-sweep", "--task", "transfer_cube", "--act-run", act, "--variants", "act_te",
+                 "--executions", "async", "--delays", "0,1", "--episodes", "3", "--max-steps", "6",
+                 "--name", "serial", "--root", str(tmp_path / "results")]) == 0
+    assert main(["latency-sweep", "--task", "transfer_cube", "--act-run", act, "--variants", "act_te",
+                 "--executions", "async", "--delays", "0,1", "--episodes", "3", "--max-steps", "6", "--workers", "2",
+                 "--name", "sharded", "--root", str(tmp_path / "results")]) == 0
+
+    def episodes(name):
+        evals = tmp_path / "results" / name / "evals" / "transfer_cube"
+        return [[{k: e[k] for k in ("seed", "control_steps", "policy_calls", "max_stage", "extra")}
+                 for e in json.loads(f.read_text())["episodes"]] for f in sorted(evals.iterdir())]
+
+    assert episodes("sharded") == episodes("serial") and len(episodes("serial")[1]) == 3
 
 
 @pytest.mark.parametrize("argv, message", [

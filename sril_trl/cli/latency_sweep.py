@@ -43,6 +43,8 @@ def register(sub) -> None:
                    'e.g. \'{"cot": 0.8}\'')
     p.add_argument("--no-calibration", action="store_true",
                    help="sril rows: ignore RUN/calibration.json (sril calibrate) and use the mode's defaults")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="local processes sharing the episodes of every evaluation (sril eval --workers)")
     p.add_argument("--name", default="latency", help="results go to <root>/<name>")
     p.add_argument("--root", default="benchmarks/results")
     p.set_defaults(func=run)
@@ -57,6 +59,7 @@ def run(args) -> int:
         task=args.task, runs=runs, name=args.name, variants=args.variants, executions=args.executions,
         delays=args.delays, episodes=args.episodes, eval_seed=args.seed, max_steps=args.max_steps, gains=args.gains,
         offload=args.offload, calibration=not args.no_calibration, root=args.root,
+        workers=args.workers,
     )
     summary = run_latency_sweep(cfg, command="sril " + shlex.join(sys.argv[1:]))
     print(markdown_table(summary))

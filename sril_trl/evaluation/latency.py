@@ -76,6 +76,8 @@ class LatencySweepConfig:
     #: offloading rows use RUN/calibration.json's COT/MCOD (sril calibrate) unless ``offload`` sets them
     calibration: bool = True
     root: str = "benchmarks/results"
+    #: local processes sharing each evaluation's episodes (the episodes are those of a serial run)
+    workers: int = 1
 
     @property
     def out(self) -> Path:
@@ -220,7 +222,8 @@ def _evaluate(cfg, policy, variant, execution, delay, run, gains, settings) -> d
     logger.info("latency sweep: %s %s d=%s on %s", variant, execution if delay != 0 else "(sync = async)",
                 delay, run)
     report = evaluate(policy, cfg.task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, max_steps=cfg.max_steps,
-                      gains=gains, progress=False, delay=delay, execution=execution, **offload)
+                      gains=gains, progress=False, delay=delay, execution=execution, workers=cfg.workers,
+                      **offload)
     report["checkpoint"] = str(run)
     report["sweep_settings"] = settings
     return report
