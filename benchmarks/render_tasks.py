@@ -5,7 +5,7 @@ with pixel observations and writes ``<out>/<task>_start.png`` (the first frame) 
 ``<out>/<task>_success.png`` (the last frame when the episode ends in stage 4, else the first
 stage-4 frame).
 
-    python benchmarks/render_tasks.py                      # the four non-ACT tasks, docs/images
+    python benchmarks/render_tasks.py                      # the non-ACT tasks, docs/images
     python benchmarks/render_tasks.py --tasks all --camera top --size 240 320
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ import torch  # noqa: E402
 from sril_trl.envs import TASKS, run_expert  # noqa: E402
 from sril_trl.envs.tasks.base import MAX_STAGE  # noqa: E402
 
-NEW_TASKS = ["bimanual_extraction", "bimanual_stack", "transfer_restore", "bimanual_restore"]
+NEW_TASKS = ["bimanual_extraction", "bimanual_stack", "transfer_restore", "bimanual_restore", "conveyor_handover"]
 
 
 def render_task(task: str, out: Path, *, seed: int, camera: str, size: tuple[int, int]) -> tuple[Path, Path]:

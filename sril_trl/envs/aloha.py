@@ -244,7 +244,7 @@ class AlohaEnv(EnvBase):
                 qpos,
                 qvel,
                 self._eeft(),
-                self.physics.data.qpos[self._bound.object_qpos_adr],
+                self.task.read_env_state(self._bound, self.physics),
                 self._last_action,
             ]
         )
@@ -295,7 +295,7 @@ class AlohaEnv(EnvBase):
         with self.physics.reset_context():
             data = self.physics.data
             data.qpos[:16] = START_ARM_POSE
-            data.qpos[self._bound.object_qpos_adr] = poses
+            self.task.write_env_state(self._bound, self.physics, poses)
             if self.control != "ee":
                 data.ctrl[:] = START_ARM_POSE
             else:

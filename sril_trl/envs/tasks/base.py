@@ -138,8 +138,18 @@ class Task:
 
     # -- randomization ---------------------------------------------------------------------------
     def sample_object_poses(self, rng: np.random.Generator) -> np.ndarray:
-        """Free-joint qpos of every object, concatenated ([7 * n_objects])."""
+        """A reset's ``env_state`` [env_state_dim]: the objects' free-joint qpos, concatenated (a task
+        with more scene state appends it, as ``conveyor_handover`` its conveyor speed)."""
         raise NotImplementedError
+
+    # -- env_state <-> physics ---------------------------------------------------------------------
+    def read_env_state(self, bound: "BoundTask", physics) -> np.ndarray:
+        """The ``env_state`` observation [env_state_dim]. Default: the objects' free-joint qpos."""
+        return physics.data.qpos[bound.object_qpos_adr]
+
+    def write_env_state(self, bound: "BoundTask", physics, state: np.ndarray) -> None:
+        """Set the scene to ``state`` (a reset's object poses; inverse of :meth:`read_env_state`)."""
+        physics.data.qpos[bound.object_qpos_adr] = state
 
     # -- reward ------------------------------------------------------------------------------------
     def stage(self, bound: "BoundTask", contacts: ContactSet, physics) -> int:
