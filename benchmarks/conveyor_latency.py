@@ -78,7 +78,7 @@ def replay(commands: np.ndarray, poses: np.ndarray) -> dict:
     return out
 
 
-def reach_along_conveyor(xs: np.ndarray, tol: float = 0.01, steps: int = 150) -> list[float]:
+def reach_along_conveyor(xs: np.ndarray, steps: int = 150) -> list[float]:
     """For each x: how far (m) the right gripper stays from the expert's catch pose moved along the
     conveyor to x (mocap scene, through the expert's via point; the expert's own catch pose is the
     reference, so the error at ``catch_x`` is 0)."""

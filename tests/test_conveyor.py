@@ -171,10 +171,12 @@ def test_part_in_the_chute_cannot_be_grasped():
     right = [Waypoint(0, INIT_MOCAP_RIGHT[:3], INIT_MOCAP_RIGHT[3:], 0), Waypoint(30, [0.25, 0.55, 0.3], down, 1),
              Waypoint(60, target + [0, 0, 0.12], down, 1), Waypoint(100, target, down, 1),
              Waypoint(130, target, down, 0), Waypoint(160, target + [0, 0, 0.1], down, 0)]
-    left = [Waypoint(0, INIT_MOCAP_LEFT[:3], INIT_MOCAP_LEFT[3:], 0), Waypoint(160, INIT_MOCAP_LEFT[:3], INIT_MOCAP_LEFT[3:], 0)]
+    left = [Waypoint(0, INIT_MOCAP_LEFT[:3], INIT_MOCAP_LEFT[3:], 0),
+            Waypoint(160, INIT_MOCAP_LEFT[:3], INIT_MOCAP_LEFT[3:], 0)]
     actions = np.concatenate([interpolate_waypoints(left, 160), interpolate_waypoints(right, 160)], axis=1)
     bound = env._bound
-    part, walls, fingers = bound.geoms("red_cube"), bound.geoms(*BELT.chute_names), np.concatenate(bound.fingers("right"))
+    part, walls = bound.geoms("red_cube"), bound.geoms(*BELT.chute_names)
+    fingers = np.concatenate(bound.fingers("right"))
     on_walls = on_part = 0
     for action in actions:
         td["action"] = torch.as_tensor(action, dtype=torch.float32)

@@ -21,13 +21,13 @@ control steps 345 and 467 (6.9 to 9.3 s; 356-440 on seeds 0-19) and falls into t
 later; the right arm reaches the conveyor from x = -0.22 on (within 1 cm of the catch pose), so the
 part is in reach for about 6.7 s, from step 56-96 to step 392-481 on those seeds, and the expert closes
 on it 10 steps after it arrives. The expert's gripper is in its catch pose from step 85 (1.7 s); a plan
-twice as fast would, 13 times slowed, still arrive at step ~560. An executor that holds its last command for d = 12 steps every k plan
-steps runs the plan (k + d) / k times slower: with the policy called every step (ACT with temporal
-ensembling, k = 1) that is 13x, the gripper is in place at step 1118, long after the part went into
-the chute; with a call every 5 or 10 steps (SRIL offloading, 3.4x and 2.2x) it is in place at step 302
-or 194 and the part runs into it. Replaying the expert's joint targets open loop with these holds
-(seeds 0-19): no holds, k = 10 and k = 5 succeed 20/20, k = 4 (4x) 14/20, k = 3, 2, 1 (5x, 7x, 13x)
-0/20, the part lost in the chute every time.
+twice as fast would, 13 times slowed, still arrive at step ~560. An executor that holds its last
+command for d = 12 steps every k plan steps runs the plan (k + d) / k times slower: with the policy
+called every step (ACT with temporal ensembling, k = 1) that is 13x, the gripper is in place at step
+1118, long after the part went into the chute; with a call every 5 or 10 steps (SRIL offloading, 3.4x
+and 2.2x) it is in place at step 302 or 194 and the part runs into it. Replaying the expert's joint
+targets open loop with these holds (seeds 0-19): no holds, k = 10 and k = 5 succeed 20/20, k = 4 (4x)
+14/20, k = 3, 2, 1 (5x, 7x, 13x) 0/20, the part lost in the chute every time.
 
 Examples:
     >>> import numpy as np
@@ -87,6 +87,9 @@ class ConveyorHandover(PropTask):
     4. the part is inside the box (centre within the walls, above the floor, below the wall tops, box
        upright), touches the box and not the table, no robot geom touches it, and the box stands on
        the table.
+
+    Success does not need the box on the receiving spot, only the part in it. A part that reached the
+    chute stays at stage 0 (the gripper does not fit into the chute; :mod:`~sril_trl.envs.tasks.belt`).
     """
 
     name = "conveyor_handover"
