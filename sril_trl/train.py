@@ -1,4 +1,4 @@
-"""Training of the chunk policies from recorded demonstrations, and an open-loop rollout.
+"""Training of the chunk policies from recorded demonstrations.
 
 ``train(config)`` reads flat TED steps (a dataset dir from ``sril_trl.data.load_demos``, or an
 in-memory tensordict such as ``synthetic_dataset``), holds out validation episodes, computes the
@@ -8,7 +8,7 @@ the end, ``RUN/best.pt`` at each new best validation loss, ``RUN/log.json`` hold
 ``resume=True`` continues from ``RUN/checkpoint.pt`` (weights, optimizer, step, RNG states), so
 an interrupted run ends with the same weights as an uninterrupted one.
 
-Batches (:class:`ChunkDataset`): B start steps drawn uniformly over the training steps; each
+Batches (:class:`~sril_trl.data.chunks.ChunkDataset`): B start steps drawn uniformly over the training steps; each
 sample is the observation at its start step t and the target chunk of steps t..t+K-1 of the same
 episode, the steps past the episode's end repeating its last action and flagged in
 ``action_is_pad`` -- the chunks torchrl's ``ActionChunkTransform`` builds (tested equal).
@@ -43,16 +43,15 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from tensordict.utils import NestedKey
-from torchrl.data import ReplayBuffer
 from tqdm.auto import tqdm
 
 from sril_trl import distributed, keys
+from sril_trl.data.chunks import (ChunkDataset, check_dataset, check_finite, episode_segments, load_source,
+                                  split_episodes)
 from sril_trl.data.demos import atomic_write_json
 from sril_trl.data.lock import output_lock
 from sril_trl.errors import NonFiniteError
@@ -73,7 +72,8 @@ from sril_trl.modules import (
 )
 from sril_trl.modules.normalization import STATE_KEYS, TARGET_KEYS
 
-__all__ = ["TrainConfig", "ChunkDataset", "train", "rollout_open_loop", "episode_segments", "check_finite"]
+#: ChunkDataset, episode_segments and check_finite live in sril_trl.data.chunks (re-exported here)
+__all__ = ["TrainConfig", "ChunkDataset", "train", "episode_segments", "check_finite"]
 
 logger = logging.getLogger(__name__)
 
@@ -153,174 +153,6 @@ class TrainConfig:
         if isinstance(d["gains"], ServoGains):
             d["gains"] = d["gains"].to_dict()
         return d
-
-
-# -- data ---------------------------------------------------------------------------------------------
-
-
-def episode_segments(data: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-    """(segment id, flat index of the segment's last step) of each step of flat TED ``data``.
-
-    A segment is a run of consecutive steps of one episode: it ends where ``episode`` changes or
-    ``("next", "done")`` is set, so chunks never cross episodes, as ActionChunkTransform's done cut.
-    """
-    episode = data.get(keys.EPISODE, None)
-    if episode is None:
-        raise KeyError(f"the dataset has no {keys.EPISODE!r} entry (int64 [N] episode index per step)")
-    episode = episode.reshape(-1)
-    n = episode.shape[0]
-    new = torch.ones(n, dtype=torch.bool)
-    new[1:] = episode[1:] != episode[:-1]
-    done = data.get(("next", "done"), None)
-    if done is not None:
-        new[1:] |= done.reshape(n)[:-1].bool()
-    seg = new.long().cumsum(0) - 1
-    first = new.nonzero().squeeze(-1)
-    last = torch.cat([first[1:] - 1, torch.tensor([n - 1])])
-    return seg, last[seg]
-
-
-class ChunkDataset:
-    """Samples (observation at step t, target chunk t..t+K-1, ``action_is_pad``) from flat TED steps.
-
-    Only the observation rows of the sampled start steps are read (a memory-mapped dataset's images
-    stay on disk); the targets ([N, C] floats) are held in memory. A
-    ``SliceSampler`` + ``ActionChunkTransform`` pipeline would read all K observations (images) of
-    every slice and build K chunks per slice (O(B K^2 C)) to use one, and by default never starts a
-    slice in an episode's last K-1 steps (the padded chunks); gathering the first chunk directly is
-    O(B K C) with ActionChunkTransform's semantics.
-
-    Args:
-        data: flat TED tensordict [N] (may be memory-mapped).
-        starts: flat indices of the steps that may start a sample (e.g. the training episodes).
-        chunk_size: K.
-        target_keys: per-step targets concatenated into the chunk (``action`` [, ``action_qvel``]).
-        obs_keys: observation entries to return.
-
-    Examples:
-        >>> import torch
-        >>> from sril_trl.data.synthetic import synthetic_dataset
-        >>> data = synthetic_dataset([3, 4])
-        >>> ds = ChunkDataset(data, torch.arange(7), chunk_size=3, target_keys=["action"],
-        ...                   obs_keys=[("observation", "qpos")])
-        >>> ds.get(torch.tensor([1, 3]))["action_is_pad"]
-        tensor([[False, False,  True],
-                [False, False, False]])
-    """
-
-    def __init__(self, data: TensorDictBase, starts: torch.Tensor, *, chunk_size: int,
-                 target_keys: Sequence[NestedKey], obs_keys: Sequence[NestedKey]) -> None:
-        self.chunk_size = int(chunk_size)
-        self.starts = torch.as_tensor(starts, dtype=torch.long)
-        _, self.seg_last = episode_segments(data)
-        self.targets = torch.cat([torch.as_tensor(data.get(k)).float().reshape(data.shape[0], -1)
-                                  for k in target_keys], -1)
-        self.obs = data.select(*obs_keys)
-
-    def __len__(self) -> int:
-        return self.starts.numel()
-
-    def get(self, index: torch.Tensor) -> TensorDict:
-        """The samples starting at the flat step indices ``index`` [B]."""
-        index = torch.as_tensor(index, dtype=torch.long)
-        steps = index[:, None] + torch.arange(self.chunk_size)
-        last = self.seg_last[index][:, None]
-        batch = self.obs[index]  # plain tensors, also from a memory-mapped dataset
-        batch.set(keys.ACTION_CHUNK_KEY, self.targets[torch.minimum(steps, last)])
-        batch.set(keys.ACTION_IS_PAD_KEY, steps > last)
-        return batch
-
-    def sample(self, batch_size: int, generator: torch.Generator) -> TensorDict:
-        pick = torch.randint(len(self), (batch_size,), generator=generator)
-        return self.get(self.starts[pick])
-
-
-def _load_source(data) -> tuple[TensorDictBase, dict, str | None]:
-    """(flat steps, meta, data dir) of a dataset dir, a replay buffer or a flat tensordict."""
-    if isinstance(data, TensorDictBase):
-        return data, {}, None
-    if data is None:
-        raise ValueError("TrainConfig.data is required: a dataset directory or a flat TED tensordict")
-    if isinstance(data, ReplayBuffer):
-        return data.storage[: len(data.storage)], {}, None
-    path = Path(data)
-    if not path.is_dir():
-        raise FileNotFoundError(f"dataset directory {str(path)!r} does not exist")
-    try:
-        from sril_trl.data import load_demos, load_meta
-    except ImportError as err:
-        raise ImportError(f"reading a dataset directory needs sril_trl.data.load_demos/load_meta: {err}") from err
-    rb = load_demos(path)
-    meta = dict(load_meta(path) or {})
-    # the stored steps, bypassing any sample-path transform of the buffer
-    return rb.storage[: len(rb.storage)], meta, str(path)
-
-
-def _check_dataset(data: TensorDictBase, policy_kwargs: dict, preset: str) -> None:
-    if data.batch_dims != 1:
-        raise ValueError(f"the dataset must be flat steps (batch_dims 1), got batch_size {tuple(data.batch_size)}")
-    needed = [keys.ACTION_KEY] + ([keys.ACTION_QVEL] if preset == "sril" else [])
-    for key in needed:
-        if data.get(key, None) is None:
-            raise KeyError(f"preset={preset!r} trains on {key!r} targets but the dataset has no such entry")
-    if policy_kwargs["obs"] == "pixels":
-        images = data.get(keys.IMAGE_KEY, None)
-        cams = list(policy_kwargs.get("cameras", ("top",)))
-        if images is None:
-            raise ValueError(
-                f"obs='pixels' trains on images {keys.IMAGE_KEY} but the dataset has none "
-                "(recorded with obs='state'?); train with obs='state' or record with images"
-            )
-        missing = [c for c in cams if c not in images.keys()]
-        if missing:
-            raise ValueError(f"cameras {missing} not in the dataset (it has {sorted(images.keys())})")
-
-
-def check_finite(data: TensorDictBase) -> None:
-    """Raise :class:`~sril_trl.errors.NonFiniteError` naming the first floating entry of flat steps ``data``
-    holding NaN/inf, with its step and episode.
-
-    Examples:
-        >>> from sril_trl.data.synthetic import synthetic_dataset
-        >>> data = synthetic_dataset([3, 4])
-        >>> data["action"][5, 2] = float("nan")
-        >>> check_finite(data)
-        Traceback (most recent call last):
-        ...
-        sril_trl.errors.NonFiniteError: the dataset has NaN/inf in 'action': 1 step(s), the first at flat step 5 (episode 1, its step 2); fix or re-record the data
-    """
-    n = data.shape[0]
-    episode = data.get(keys.EPISODE, None)
-    for key in data.keys(include_nested=True, leaves_only=True):
-        value = data.get(key)
-        if not isinstance(value, torch.Tensor) or not value.is_floating_point():
-            continue
-        bad = ~torch.isfinite(value.reshape(n, -1)).all(-1)
-        if bool(bad.any()):
-            first = int(bad.nonzero()[0])
-            where = f"flat step {first}"
-            if episode is not None:
-                ep = episode.reshape(-1)
-                start = int((ep[:first] != ep[first]).nonzero().max()) + 1 if bool((ep[:first] != ep[first]).any()) else 0
-                where += f" (episode {int(ep[first])}, its step {first - start})"
-            name = "/".join(key) if isinstance(key, tuple) else key
-            raise NonFiniteError(
-                f"the dataset has NaN/inf in {name!r}: {int(bad.sum())} step(s), the first at {where}; "
-                "fix or re-record the data"
-            )
-
-
-def _split_episodes(data: TensorDictBase, val_episodes: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    episode = data.get(keys.EPISODE).reshape(-1)
-    ids = episode.unique()
-    if val_episodes < 0 or val_episodes >= ids.numel():
-        raise ValueError(
-            f"val_episodes must be in [0, {ids.numel() - 1}] for {ids.numel()} episodes, got {val_episodes}"
-        )
-    perm = torch.randperm(ids.numel(), generator=torch.Generator().manual_seed(seed))
-    val_ids = ids[perm[:val_episodes]]
-    is_val = torch.isin(episode, val_ids)
-    return (~is_val).nonzero().squeeze(-1), is_val.nonzero().squeeze(-1)
 
 
 # -- training -----------------------------------------------------------------------------------------
@@ -473,11 +305,11 @@ def _train(cfg: TrainConfig) -> Path:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
     torch.set_num_threads(cfg.threads)
 
-    flat, meta, data_dir = _load_source(cfg.data)
+    flat, meta, data_dir = load_source(cfg.data)
     policy_kwargs = cfg.policy_kwargs()
     if cfg.obs == "pixels" and meta.get("cameras") and "cameras" not in policy_kwargs:
         policy_kwargs["cameras"] = list(meta["cameras"])
-    _check_dataset(flat, policy_kwargs, cfg.preset)
+    check_dataset(flat, policy_kwargs, cfg.preset)
     check_finite(flat)
     if resumed is not None:
         _check_resume(cfg, policy_kwargs, resumed["config"])
@@ -492,7 +324,7 @@ def _train(cfg: TrainConfig) -> Path:
         raise ValueError(f"resume: {ckpt_path} was trained for task {resumed['task']!r}, the data is {task!r}")
     gains = ServoGains.resolve(cfg.gains if cfg.gains is not None else meta.get("gains"))
 
-    train_idx, val_idx = _split_episodes(flat, cfg.val_episodes, cfg.seed)
+    train_idx, val_idx = split_episodes(flat, cfg.val_episodes, cfg.seed)
     seg, seg_last = episode_segments(flat)
     longest = int((seg_last - torch.arange(seg.numel())).max()) + 1
     chunk_size = policy_kwargs["chunk_size"]
@@ -630,69 +462,3 @@ def _train(cfg: TrainConfig) -> Path:
         atomic_write_json(log, out / "log.json")
     distributed.barrier()  # the checkpoint is written when train() returns, on every rank
     return ckpt_path
-
-
-# -- open-loop execution ------------------------------------------------------------------------------
-
-
-def _positions(chunk: torch.Tensor) -> torch.Tensor:
-    return chunk[..., : keys.ACTION_DIM]
-
-
-def rollout_open_loop(policy: ChunkPolicy, env, max_steps: int | None = None) -> dict:
-    """Run one episode executing each predicted chunk open loop (one policy call every K steps).
-
-    Built from torchrl's :class:`~torchrl.modules.tensordict_module.MultiStepActorWrapper` (the
-    policy's first 14 chunk dims are the cached actions) on ``env`` plus an ``InitTracker``; when
-    the env takes ``"skip_render"``, only the step before the next inference renders.
-
-    Args:
-        policy: a ChunkPolicy (used in eval mode, without gradients).
-        env: an unbatched torchrl env with the observation keys the policy reads.
-        max_steps: step limit (default: ``env.max_steps``).
-
-    Returns:
-        ``dict(success, steps, stage, policy_calls, rendered)`` (``rendered``: frames rendered, or
-        None when the env has no ``"rendered"`` output).
-    """
-    from torchrl.envs import BatchSizeTransform, Compose, InitTracker, TransformedEnv
-    from torchrl.modules.tensordict_module.actors import MultiStepActorWrapper
-
-    if max_steps is None:
-        max_steps = getattr(env, "max_steps", None)
-        if max_steps is None:
-            raise ValueError("max_steps is required: the env has no max_steps attribute")
-    transforms = [] if "is_init" in env.observation_spec.keys() else [InitTracker()]
-    if env.batch_size == ():
-        # MultiStepActorWrapper indexes the tensordict with its [1]-shaped is_init: it needs a batch dim
-        transforms.append(BatchSizeTransform(reshape_fn=lambda data: data.unsqueeze(0)))
-    if transforms:
-        env = TransformedEnv(env, Compose(*transforms), auto_unwrap=False)
-    k = policy.chunk_size
-    position_chunk = "action_chunk"
-    actor = MultiStepActorWrapper(
-        TensorDictSequential(policy, TensorDictModule(_positions, [keys.ACTION_CHUNK_KEY], [position_chunk])),
-        n_steps=k, chunk_keys=[position_chunk], action_keys=[env.action_key],
-    )
-    modules = [actor]
-    if keys.SKIP_RENDER in env.full_state_spec.keys(True, True):
-        # counter = index + 1 of the cached action about to run; the K-th one's result feeds the next call
-        modules.append(TensorDictModule(lambda c: c < k, [actor.counter_key], [keys.SKIP_RENDER]))
-    was_training = policy.training
-    policy.eval()
-    try:
-        with torch.no_grad():
-            rollout = env.rollout(max_steps, policy=TensorDictSequential(*modules), break_when_any_done=True)
-    finally:
-        policy.train(was_training)
-    nxt = rollout["next"]
-    success = nxt.get(keys.SUCCESS, None)
-    stage = nxt.get(keys.STAGE, None)
-    rendered = nxt.get(keys.RENDERED, None)
-    return {
-        "success": bool(success.any()) if success is not None else False,
-        "steps": int(rollout.shape[-1]),
-        "stage": int(stage.max()) if stage is not None else None,
-        "policy_calls": int((rollout[actor.counter_key] == 1).sum()),
-        "rendered": int(rendered.sum()) if rendered is not None else None,
-    }

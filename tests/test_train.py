@@ -15,7 +15,8 @@ from torchrl.envs.utils import check_env_specs
 from sril_trl import keys
 from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.modules import load_checkpoint, load_policy, make_policy
-from sril_trl.train import ChunkDataset, TrainConfig, episode_segments, rollout_open_loop, train
+from sril_trl.evaluation.open_loop import rollout_open_loop
+from sril_trl.train import ChunkDataset, TrainConfig, episode_segments, train
 
 TINY_POLICY = {"nheads": 2, "enc_layers": 1, "dropout": 0.0}
 
