@@ -10,6 +10,7 @@ from torchrl.envs.utils import check_env_specs
 from sril_trl.envs import TASKS, make_env, run_expert
 from sril_trl.envs.aloha import START_ARM_POSE, AlohaEnv
 from sril_trl.envs.tasks.conveyor import BOX, PART_HALF, RECEIVE_XY
+from task_helpers import FakeContacts, hold_action
 
 TASK = TASKS["conveyor_handover"]
 BELT = TASK.belt
@@ -17,19 +18,6 @@ RLF, RRF = "vx300s_right/10_left_gripper_finger", "vx300s_right/10_right_gripper
 LF = "vx300s_left/10_left_gripper_finger"
 IDENTITY = [1.0, 0, 0, 0]
 
-
-class FakeContacts:
-    """Contacts given by geom-name pairs, for checking stage rules without a contact solve."""
-
-    def __init__(self, bound, pairs):
-        self._pairs = {frozenset((int(bound.geoms(a)[0]), int(bound.geoms(b)[0]))) for a, b in pairs}
-
-    def touching(self, a, b):
-        return any(frozenset((int(i), int(j))) in self._pairs for i in a for j in b)
-
-
-def hold_action():
-    return torch.tensor(np.r_[START_ARM_POSE[:6], 1.0, START_ARM_POSE[8:14], 1.0], dtype=torch.float32)
 
 
 def state(part_xyz, box_xy, speed=0.05):

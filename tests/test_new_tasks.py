@@ -10,25 +10,13 @@ from sril_trl.envs.aloha import START_ARM_POSE, AlohaEnv
 from sril_trl.envs.tasks.base import ContactSet
 from sril_trl.envs.tasks.props import CUBE_HALF, OpenBox, base_spec, start_mocap_poses
 from sril_trl.envs.tasks.restore import BOX
+from task_helpers import FakeContacts, hold_action
 
 NEW_TASKS = ["bimanual_extraction", "bimanual_stack", "transfer_restore", "bimanual_restore"]
 LF, RF = "vx300s_left/10_left_gripper_finger", "vx300s_left/10_right_gripper_finger"
 RLF, RRF = "vx300s_right/10_left_gripper_finger", "vx300s_right/10_right_gripper_finger"
 IDENTITY = [1.0, 0, 0, 0]
 
-
-class FakeContacts:
-    """Contacts given by geom-name pairs, for checking stage rules without a contact solve."""
-
-    def __init__(self, bound, pairs):
-        self._pairs = {frozenset((int(bound.geoms(a)[0]), int(bound.geoms(b)[0]))) for a, b in pairs}
-
-    def touching(self, a, b):
-        return any(frozenset((int(i), int(j))) in self._pairs for i in a for j in b)
-
-
-def hold_action():
-    return torch.tensor(np.r_[START_ARM_POSE[:6], 1.0, START_ARM_POSE[8:14], 1.0], dtype=torch.float32)
 
 
 def stage_at(env, poses, pairs, arm_offset=0.0):

@@ -294,14 +294,19 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                         name = f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json"
                         report = _evaluate_row(cfg, task, variant, seed, run, gains, cfg.out / "evals" / task / name)
                         rows.append(_row(task, variant, seed, method, gains, report))
-    summary = {
+    summary = run_summary(command, cfg, rows)
+    write_reports(summary, cfg.out)
+    return summary
+
+
+def run_summary(command: str, cfg, rows: list[dict]) -> dict:
+    """A results summary: the command, the machine, the config dataclass ``cfg`` and the ``rows``."""
+    return {
         "command": command,
         "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "rows": rows,
     }
-    write_reports(summary, cfg.out)
-    return summary
 
 
 def _row(task, variant, seed, downsample, gains, report) -> dict:

@@ -24,19 +24,15 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import platform
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
-
-import torch
 
 from sril_trl.data.demos import atomic_write_json
 from sril_trl.data.lock import output_lock
 from sril_trl.errors import UserError
-from sril_trl.evaluation.bench import ROW_NAMES, ROWS
+from sril_trl.evaluation.bench import ROW_NAMES, ROWS, run_summary
 from sril_trl.transforms.latency import EXECUTIONS, MEASURED, check_delay
 
 __all__ = ["DEFAULT_DELAYS", "LatencySweepConfig", "run_latency_sweep", "result_name", "markdown_table",
@@ -178,12 +174,7 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
                         path.parent.mkdir(parents=True, exist_ok=True)
                         atomic_write_json(report, path)
                     rows.append(_row(cfg.task, variant, execution, delay, seed, run, report))
-    summary = {
-        "command": command,
-        "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
-        "rows": rows,
-    }
+    summary = run_summary(command, cfg, rows)
     write_reports(summary, cfg.out)
     return summary
 
