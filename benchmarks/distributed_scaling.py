@@ -58,6 +58,8 @@ def parse_args(argv=None):
     p.add_argument("--train-args", default="", help="more `sril train` flags for both runs (default: none)")
     p.add_argument("--success-episodes", type=int, default=0,
                    help="evaluate both trained policies on this many episodes (part 3; 0: skip)")
+    p.add_argument("--ceiling", action="store_true",
+                   help="also run --nproc independent single-process trainings at once: the hardware's ceiling")
     p.add_argument("--work", help="folder for the two training runs (must not exist; default: a new temp dir)")
     p.add_argument("--out", default="benchmarks/results/distributed")
     return p.parse_args(argv)
@@ -91,7 +93,7 @@ def sril_command(*argv: str) -> list[str]:
     return [sys.executable, "-m", "sril_trl", "--threads", "1", *argv]
 
 
-def train_run(args, out: Path, nproc: int) -> dict:
+def _train_command(args, out: Path, nproc: int) -> tuple[list[str], dict]:
     cmd = sril_command("train", "--data", str(args.data), *SMALL_ACT, "--steps", str(args.steps), "--batch-size",
                        str(args.batch_size), "--out", str(out), "--no-progress", *shlex.split(args.train_args))
     if nproc > 1:
@@ -99,14 +101,39 @@ def train_run(args, out: Path, nproc: int) -> dict:
     root = str(Path(sril_trl.__file__).resolve().parents[1])  # the sril_trl this script imports
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": os.pathsep.join(
         [root, *filter(None, [os.environ.get("PYTHONPATH")])])}
+    return cmd, env
+
+
+def _samples_per_s(out: Path) -> tuple[float, int]:
+    """Median training samples/s of a run's log.json windows (the first, warm-up, left out), and the windows."""
+    windows = [e["samples_per_s"] for e in json.loads((out / "log.json").read_text())["train"]]
+    return statistics.median(windows[1:] or windows), len(windows)
+
+
+def train_run(args, out: Path, nproc: int) -> dict:
+    cmd, env = _train_command(args, out, nproc)
     print("$", shlex.join(cmd), flush=True)
     start = time.perf_counter()
     subprocess.run(cmd, check=True, env=env)
     wall = time.perf_counter() - start
-    windows = [e["samples_per_s"] for e in json.loads((out / "log.json").read_text())["train"]]
-    steady = windows[1:] or windows
-    return {"nproc": nproc, "command": shlex.join(cmd), "wall_s": wall, "samples_per_s": statistics.median(steady),
-            "windows": len(windows), "run": str(out)}
+    rate, windows = _samples_per_s(out)
+    return {"nproc": nproc, "command": shlex.join(cmd), "wall_s": wall, "samples_per_s": rate,
+            "windows": windows, "run": str(out)}
+
+
+def independent_runs(args, work: Path, n: int) -> dict:
+    """``n`` single-process trainings at once, not communicating: their summed samples/s is the most any
+    ``n``-process data parallelism can reach on this machine (the cores' shared caches, memory bandwidth
+    and clocks, without DDP's gradient exchange)."""
+    procs = []
+    for i in range(n):
+        cmd, env = _train_command(args, work / f"independent_{i}", 1)
+        print("$", shlex.join(cmd), "&", flush=True)
+        procs.append(subprocess.Popen(cmd, env=env))
+    if any(p.wait() != 0 for p in procs):
+        raise SystemExit("an independent training run failed")
+    rates = [_samples_per_s(work / f"independent_{i}")[0] for i in range(n)]
+    return {"processes": n, "samples_per_s_each": rates, "samples_per_s": sum(rates)}
 
 
 def success(run: str, task: str, args) -> dict:
@@ -127,6 +154,9 @@ def train_part(args) -> dict:
     many = train_run(args, work / f"train_{args.nproc}proc", args.nproc)
     result = {"data": str(args.data), "steps": args.steps, "batch_size_per_process": args.batch_size,
               "runs": [one, many], "ratio": many["samples_per_s"] / one["samples_per_s"]}
+    if args.ceiling:
+        ceiling = independent_runs(args, work, args.nproc)
+        result["independent"] = {**ceiling, "ratio": ceiling["samples_per_s"] / one["samples_per_s"]}
     if args.success_episodes > 0:
         task = load_policy(one["run"]).task
         a, b = success(one["run"], task, args), success(many["run"], task, args)
@@ -159,6 +189,11 @@ def markdown(results: dict) -> str:
         for r in (one, many):
             lines.append(f"| {r['nproc']} | {r['nproc'] * tr['batch_size_per_process']} | {r['samples_per_s']:.1f} | "
                          f"{r['wall_s']:.1f} | {r['samples_per_s'] / one['samples_per_s']:.2f}x |")
+        if "independent" in tr:
+            ind = tr["independent"]
+            lines.append(f"| {ind['processes']} independent runs at once (no DDP: the machine's ceiling) | "
+                         f"{tr['batch_size_per_process']} each | {ind['samples_per_s']:.1f} "
+                         f"({' + '.join(f'{r:.1f}' for r in ind['samples_per_s_each'])}) | - | {ind['ratio']:.2f}x |")
         lines += ["", "Target: >= 1.60x.", ""]
         if "success" in tr:
             s = tr["success"]

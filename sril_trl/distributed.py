@@ -280,7 +280,12 @@ class DataParallelLoss(torch.nn.Module):
         super().__init__()
         device = torch.device(device)
         kwargs = {"device_ids": [device.index]} if device.type == "cuda" else {}
-        self.ddp = DistributedDataParallel(_LossForward(loss_module), **kwargs)
+        # buffers are broadcast from rank 0 at every forward only where training changes them (BatchNorm
+        # running statistics); the normalization stats and tables of the policies are constants
+        tracked = any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats
+                      for m in loss_module.modules())
+        self.ddp = DistributedDataParallel(_LossForward(loss_module), broadcast_buffers=tracked,
+                                           gradient_as_bucket_view=True, **kwargs)
 
     def forward(self, batch):
         return self.ddp(batch)

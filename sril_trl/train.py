@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from sril_trl import distributed, keys
@@ -266,11 +266,16 @@ def _restore_rng(rng: dict, gen: torch.Generator, seed: int, rank: int, step: in
         torch.manual_seed(distributed.rank_seed(seed, rank, "torch", step))
 
 
-def _mean_over_ranks(loss: torch.Tensor, loss_td: TensorDictBase) -> dict:
-    """The total loss and the ACT loss parts, averaged over the ranks (one small all-reduce)."""
-    names = ["loss"] + [k for k in ("loss_reconstruction", "loss_kl") if k in loss_td.keys()]
-    values = torch.stack([loss.detach(), *(loss_td[k].detach() for k in names[1:])]).double()
-    return dict(zip(names, distributed.all_reduce_mean(values).tolist()))
+def _mean_over_ranks(values: dict[str, float]) -> dict[str, float]:
+    """``values`` (a log window's mean losses) averaged over the ranks: one small all-reduce."""
+    names = sorted(values)
+    reduced = distributed.all_reduce_mean(torch.tensor([values[k] for k in names], dtype=torch.float64))
+    return dict(zip(names, reduced.tolist()))
+
+
+def _non_finite(what: str, step: int, out: Path) -> str:
+    return (f"{what} at step {step + 1} of {out}; stopped (checkpoints written before it are kept); check the "
+            "data, lower lr or grad_clip")
 
 
 def _train(cfg: TrainConfig) -> Path:
@@ -420,16 +425,18 @@ def _train(cfg: TrainConfig) -> Path:
         batch = dataset.sample(cfg.batch_size, gen).to(device)
         loss_td = forward(batch)
         loss = total_loss(loss_td)
-        reduced = _mean_over_ranks(loss, loss_td) if world > 1 else None
-        loss_value = loss.item() if reduced is None else reduced["loss"]
-        if not math.isfinite(loss_value):
-            raise NonFiniteError(
-                f"training loss is {loss_value} at step {step + 1} of {out}; stopped (checkpoints written "
-                "before it are kept); check the data, lower lr or grad_clip"
-            )
+        loss_value = loss.item()
+        if world == 1 and not math.isfinite(loss_value):
+            raise NonFiniteError(_non_finite(f"training loss is {loss_value}", step, out))
         optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        # data-parallel: the gradients are the ranks' average, so a non-finite loss on any rank makes the
+        # gradient norm non-finite on every rank, and all stop at the same step (no extra collective per step)
+        if world > 1 and not (math.isfinite(loss_value) and math.isfinite(float(grad_norm))):
+            raise NonFiniteError(_non_finite(f"training loss {loss_value} / gradient norm {float(grad_norm)} on "
+                                             f"rank {rank} (a rank's non-finite loss reaches every rank's gradients)",
+                                             step, out))
         optim.step()
         step += 1
         bar.update(1)
@@ -437,10 +444,13 @@ def _train(cfg: TrainConfig) -> Path:
         window.setdefault("grad_norm", []).append(float(grad_norm))
         for k in ("loss_reconstruction", "loss_kl"):
             if k in loss_td.keys():
-                window.setdefault(k, []).append(float(loss_td[k]) if reduced is None else reduced[k])
+                window.setdefault(k, []).append(float(loss_td[k]))
         if step % cfg.log_every == 0 or step == cfg.steps:
+            means = {k: sum(v) / len(v) for k, v in window.items()}
+            if world > 1:  # the window's losses averaged over the ranks (grad_norm is the same on every rank)
+                means.update(_mean_over_ranks({k: v for k, v in means.items() if k != "grad_norm"}))
             # samples of every rank: the effective batch is world x batch_size
-            entry = {"step": step, **{k: sum(v) / len(v) for k, v in window.items()},
+            entry = {"step": step, **means,
                      "samples_per_s": len(window["loss"]) * cfg.batch_size * world / (time.perf_counter() - t0)}
             log["train"].append(entry)
             bar.set_postfix(loss=f"{entry['loss']:.4f}")

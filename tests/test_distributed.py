@@ -85,6 +85,36 @@ def test_two_ranks_train_with_one_writer_equal_replicas_and_resume_on_one(tmp_pa
     assert [e["step"] for e in json.loads((run / "log.json").read_text())["train"]] == [1, 2, 3, 4, 5]
 
 
+def _nan_loss_on_rank_1(cfg: TrainConfig) -> None:
+    """One rank: train, rank 1's loss turning NaN at its 2nd training step."""
+    import sril_trl.train as train_module
+
+    real, steps = train_module.total_loss, []
+
+    def total(td):
+        loss = real(td)
+        if torch.is_grad_enabled():  # a training step, not validation
+            steps.append(1)
+            if distributed.rank() == 1 and len(steps) == 2:
+                return loss * float("nan")
+        return loss
+
+    train_module.total_loss = total
+    try:
+        train(cfg)
+    finally:
+        train_module.total_loss = real
+
+
+def test_a_non_finite_loss_on_one_rank_stops_every_rank_at_that_step(tmp_path):
+    from sril_trl.errors import NonFiniteError
+
+    cfg = TrainConfig(data=tiny_data(), preset="act", out=str(tmp_path / "run"), **TINY)
+    with pytest.raises(NonFiniteError, match=r"gradient norm nan on rank [01] .* at step 2 of .*; stopped"):
+        launcher.launch(_nan_loss_on_rank_1, cfg, nproc=2, start_method="fork")
+    assert load_checkpoint(tmp_path / "run" / "checkpoint.pt")["step"] == 1  # the NaN step was never applied
+
+
 def test_a_two_rank_resume_is_the_uninterrupted_run_and_any_rank_count_resumes(tmp_path):
     def cfg(name, steps, **kw):
         return TrainConfig(data=tiny_data(), preset="sril", out=str(tmp_path / name), **{**TINY, "steps": steps}, **kw)
