@@ -141,3 +141,16 @@ def test_bench_trains_the_diffusion_rows_with_their_own_settings(tmp_path):
     bad = BenchConfig(**{**cfg.__dict__, "name": "bad", "diffusion": {"stepz": 2}})
     with pytest.raises(ValueError, match=r"BenchConfig.diffusion: unknown training settings \['stepz'\]"):
         run_bench(bad)
+
+
+def test_sril_demo_runs_its_bench_at_tiny_size(tmp_path, capsys):
+    """`make demo` is `sril demo`: the same command at tiny size prints its Table I rows."""
+    from sril_trl.cli import main
+
+    assert main(["demo", "--out", str(tmp_path), "--demos", "2", "--steps", "2", "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    for row in ("| ACT [stock] |", "| ACT [high] |", "| SRIL [stride3, high] |", "| SRIL (W/O SIL) [stride3, high] |"):
+        assert row in out, row
+    rows = json.loads((tmp_path / "demo" / "summary.json").read_text())["rows"]
+    assert {(r["variant"], r["downsample"], r["gains"]) for r in rows} >= {("act_te", "none", "stock"),
+                                                                          ("sril", "stride3", "high")}
