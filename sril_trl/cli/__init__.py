@@ -96,14 +96,16 @@ def error_message(err: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    # before the subcommands import dm_control: its absl logging calls logging.basicConfig() on first use, and a
+    # root handler set up there would turn this one into a no-op (and hide every INFO line)
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("sril_trl").setLevel(logging.INFO)  # this package's INFO lines; others' from WARNING
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exit_:  # --help, or a usage error already printed as one line
         return int(exit_.code or 0) if not isinstance(exit_.code, str) else 2
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    if args.verbose:
+        logging.getLogger("sril_trl").setLevel(logging.DEBUG)
     import torch
 
     torch.set_num_threads(max(1, args.threads or 1))
