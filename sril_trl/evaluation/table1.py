@@ -24,8 +24,11 @@ Examples:
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Iterable, Sequence
 
+from sril_trl.data.demos import atomic_write_json
 from sril_trl.evaluation.bench import ROW_NAMES, row_key, row_name
 from sril_trl.evaluation.metrics import wilson_interval
 
@@ -132,6 +135,16 @@ def _speedup(rows: Sequence[dict], task: str, key: tuple[str, str, str], cell: d
     return ref["loop_time_s"] / cell["loop_time_s"] if ref and ref["loop_time_s"] else None
 
 
+def _row_keys(extra: Sequence[tuple[str, str, str]]) -> list[tuple[str, str, str]]:
+    """The paper's five rows as bench row keys (SRIL on SPAM, stock servos), then ``extra``."""
+    return [(v, "spam" if v.startswith("sril") else "none", "stock") for v in PAPER_VARIANTS] + list(extra)
+
+
+def _row_names(keys, extra) -> dict:
+    """The paper's row names for its rows, the bench's (with acceleration and servos) for the others."""
+    return {k: ROW_NAMES[k[0]] if _faithful(k) else row_name(k, list(extra)) for k in keys}
+
+
 def _faithful(key: tuple[str, str, str]) -> bool:
     variant, downsample, gains = key
     return variant in PAPER_VARIANTS and gains == "stock" and downsample in ("none", "spam")
@@ -152,8 +165,8 @@ def paper_layout_table(rows: Sequence[dict], extra: Sequence[tuple[str, str, str
     (ours) and of the paper (paper). Tasks without any of our rows are left out; a missing cell is
     ``-``. Ends with the mean speed-up of SRIL over the tasks that have both rows."""
     tasks = [t for t in PAPER_TASKS if any(r["task"] == t[0] for r in rows)]
-    keys = [(v, "spam" if v.startswith("sril") else "none", "stock") for v in PAPER_VARIANTS] + list(extra)
-    names = {k: row_name(k, list(extra)) if not _faithful(k) else ROW_NAMES[k[0]] for k in keys}
+    keys = _row_keys(extra)
+    names = _row_names(keys, extra)
     lines: list[str] = []
     ours_speedup: dict[tuple, dict] = {k: {} for k in keys}
     paper_speedup: dict[str, float] = {}
@@ -194,7 +207,8 @@ def paper_layout_table(rows: Sequence[dict], extra: Sequence[tuple[str, str, str
 def interval_table(rows: Sequence[dict], extra: Sequence[tuple[str, str, str]] = ()) -> str:
     """Markdown: one line per (task, row) with both stage columns' 95% Wilson intervals, episodes and
     training seeds, in the paper's order."""
-    keys = [(v, "spam" if v.startswith("sril") else "none", "stock") for v in PAPER_VARIANTS] + list(extra)
+    keys = _row_keys(extra)
+    names = _row_names(keys, extra)
     lines = ["| task | policy | first column | 95% CI | second column | 95% CI | episodes | seeds |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for task, *_ in PAPER_TASKS:
@@ -204,7 +218,7 @@ def interval_table(rows: Sequence[dict], extra: Sequence[tuple[str, str, str]] =
                 continue
             a, b = cell["columns"]
             ci = {c: "-".join(f"{100 * x:.0f}%" for x in cell["ci95"][c]) for c in (a, b)}
-            lines.append(f"| {task} | {row_name(key, list(extra)) if not _faithful(key) else ROW_NAMES[key[0]]} | "
+            lines.append(f"| {task} | {names[key]} | "
                          f"{a} {_pct(cell['rates'][a])} | {ci[a]} | {b} {_pct(cell['rates'][b])} | {ci[b]} | "
                          f"{cell['episodes']} | {cell['seeds']} |")
     return "\n".join(lines)
@@ -214,11 +228,6 @@ def write_table1(summaries: Sequence[str], out, extra: Sequence[tuple[str, str, 
     """Merge the bench summaries at ``summaries`` (paths, first wins), write ``out/table.md`` (the paper
     layout, then the 95% intervals) and ``out/summary.json`` (the merged rows and their sources); returns
     the paper-layout table."""
-    import json
-    from pathlib import Path
-
-    from sril_trl.data.demos import atomic_write_json
-
     loaded = []
     for path in summaries:
         path = Path(path)
