@@ -390,10 +390,13 @@ def tiny_checkpoint(tmp_path, preset, name, seed):
     return str(tmp_path / name)
 
 
-def test_evaluate_with_a_delay_counts_the_waiting_once():
-    from sril_trl.evaluation import evaluate
+def test_evaluate_with_a_delay_counts_the_waiting_once(monkeypatch):
+    from sril_trl.evaluation import evaluate, rollout
     from sril_trl.modules import make_policy
 
+    ticks = iter(range(10**6))  # every policy call takes 0.5 ms: the accounting, not this machine's load, is tested
+    timed = rollout.TimedPolicy
+    monkeypatch.setattr(rollout, "TimedPolicy", lambda policy: timed(policy, clock=lambda: next(ticks) * 5e-4))
     torch.manual_seed(0)
     policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1, task="transfer_cube").eval()
     report = evaluate(policy, "transfer_cube", "act_te", episodes=1, max_steps=12, progress=False, delay=2)
