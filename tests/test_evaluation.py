@@ -149,8 +149,10 @@ def test_sril_demo_runs_its_bench_at_tiny_size(tmp_path, capsys):
 
     assert main(["demo", "--out", str(tmp_path), "--demos", "2", "--steps", "2", "--episodes", "1"]) == 0
     out = capsys.readouterr().out
-    for row in ("| ACT [stock] |", "| ACT [high] |", "| SRIL [stride3, high] |", "| SRIL (W/O SIL) [stride3, high] |"):
+    for row in ("| ACT [stock] |", "| ACT [high] |", "| SRIL (ACT net) [stride3, high] |",
+                "| SRIL (ACT net, W/O SIL) [stride3, high] |"):
         assert row in out, row
     rows = json.loads((tmp_path / "demo" / "summary.json").read_text())["rows"]
-    assert {(r["variant"], r["downsample"], r["gains"]) for r in rows} >= {("act_te", "none", "stock"),
-                                                                          ("sril", "stride3", "high")}
+    assert {(r["variant"], r["downsample"], r["gains"]) for r in rows} == {
+        ("act_chunk", "none", "stock"), ("act_chunk", "none", "high"), ("act_te", "none", "stock"),
+        ("act_te", "none", "high"), ("sril_act_no_sil", "stride3", "high"), ("sril_act", "stride3", "high")}

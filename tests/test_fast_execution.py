@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -17,7 +18,7 @@ from sril_trl.data.synthetic import synthetic_dataset, synthetic_episode
 from sril_trl.envs import ServoGains, make_env, parse_gains
 from sril_trl.envs.scene import compile_physics
 from sril_trl.evaluation import evaluate
-from sril_trl.evaluation.bench import BenchConfig, markdown_table, row_name, run_bench
+from sril_trl.evaluation.bench import BenchConfig, markdown_table, row_key, row_name, run_bench
 from sril_trl.evaluation.calibrate import calibrate, choose, load_calibration
 from sril_trl.modules import load_policy, make_policy
 from sril_trl.train import TrainConfig, train
@@ -299,3 +300,27 @@ def test_bench_rows_by_acceleration_and_servos(tmp_path):
         run_bench(BenchConfig(**{**cfg.__dict__, "resimulate": False}))
     with pytest.raises(ValueError, match=r"BenchConfig.policy: .*'nhead'"):
         run_bench(BenchConfig(**{**cfg.__dict__, "policy": {"nhead": 2}}))
+
+
+def test_bench_trains_an_act_network_on_the_accelerated_demos(tmp_path):
+    cfg = BenchConfig(name="actnet", tasks=["transfer_cube"], train_seeds=[0], demos=2, episodes=1, steps=2,
+                      batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+                      variants=["act_te", "sril_act_no_sil", "sril_act"], downsample=["stride2", "spam"],
+                      calibrate=True, calibrate_episodes=1, calibrate_cots=[0.5],
+                      root=str(tmp_path / "results"), cache=str(tmp_path / "cache"))
+    summary = run_bench(cfg)
+    assert [row_key(r) for r in summary["rows"]] == [
+        ("act_te", "none", "stock"), ("sril_act_no_sil", "stride2", "stock"), ("sril_act", "stride2", "stock"),
+        ("sril_act_no_sil", "spam", "stock"), ("sril_act", "spam", "stock")]
+    runs = tmp_path / "cache" / "actnet" / "runs" / "transfer_cube"
+    assert sorted(p.name for p in runs.iterdir()) == ["act_s0", "act_spam_s0", "act_stride2_stock_s0"]
+    data = tmp_path / "cache" / "actnet" / "data"
+    for run, dataset in [("act_s0", "transfer_cube"), ("act_stride2_stock_s0", "transfer_cube_stride2_stock"),
+                         ("act_spam_s0", "transfer_cube_spam")]:
+        config = json.loads((runs / run / "config.json").read_text())
+        assert (config["preset"], Path(config["data"]).name) == ("act", dataset)
+    calibration = json.loads((runs / "act_stride2_stock_s0" / "calibration.json").read_text())
+    assert summary["rows"][2]["offload"]["cot"] == calibration["cot"] == 0.5
+    assert summary["rows"][1]["offload"]["mode"] == "act_te" and summary["rows"][2]["offload"]["mode"] == "sril"
+    table = markdown_table(summary)
+    assert "| SRIL (ACT net) [stride2] |" in table and "| SRIL (ACT net, W/O SIL) [spam] |" in table

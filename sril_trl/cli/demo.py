@@ -2,9 +2,10 @@
 
 Records a few scripted transfer-cube demos, trains a small state-obs ACT on the raw demos and evaluates it
 on the stock and on the stiff (``high``) servos, trains SRIL on the best fast-execution configuration of
-the README's benchmark (every 3rd target, re-simulated on the ``high`` servos) and prints the side-by-side
-table. ``--paper-spam`` runs the paper's recipe instead (SRIL on the SPAM-downsampled recordings, stock
-servos). It is ``sril bench`` with small settings; everything is cached under ``--out``, so a second run
+the README's benchmark (ACT's network on every 3rd target, re-simulated on the ``high`` servos, executed
+with SRIL's ensemble and offloading) and prints the side-by-side table. ``--net sril`` trains the paper's
+pattern-augmented network instead; ``--paper-spam`` runs the paper's recipe (the pattern-augmented network
+on the SPAM-downsampled recordings, stock servos). It is ``sril bench`` with small settings; everything is cached under ``--out``, so a second run
 only prints.
 """
 from __future__ import annotations
@@ -29,6 +30,9 @@ def register(sub) -> None:
     p.add_argument("--paper-spam", action="store_true",
                    help="the paper's recipe: SRIL on the SPAM-downsampled recordings (stock servos, no "
                    "re-simulation)")
+    p.add_argument("--net", choices=("act", "sril"), default=None,
+                   help="network of the SRIL rows: act (ACT's, the default) or sril (the paper's pattern-augmented "
+                   "one, the default with --paper-spam)")
     p.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per row")
     p.set_defaults(func=run)
 
@@ -41,8 +45,11 @@ def run(args) -> int:
     else:
         gains = ["stock"] + ([args.sril_gains] if args.sril_gains != "stock" else [])
         fast = dict(downsample=[args.downsample], gains=gains, sril_gains=[args.sril_gains], resimulate=True)
+    net = args.net or ("sril" if args.paper_spam else "act")
+    srils = ["sril_act_no_sil", "sril_act"] if net == "act" else ["sril_no_sil", "sril"]
     cfg = BenchConfig(
         name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps, **fast,
+        variants=["act_chunk", "act_te", *srils],
         batch_size=16, lr=3e-4, chunk_size=50, d_model=128, policy=dict(DEMO_POLICY),
         root=args.out, cache=args.out,
     )

@@ -4,7 +4,9 @@ Rows (paper Table I): ``act_chunk`` ACT (no integration: open-loop chunks), ``ac
 ensemble every step), ``sril_no_sil`` SRIL (w/o SIL: the SRIL checkpoint executed like ``act_te``),
 ``sril`` SRIL (ensemble + cognitive offloading); optional ``diffusion`` (Diffusion Policy, open-loop chunks as in
 the paper), ``diffusion_te`` (the same checkpoint, temporal ensemble every step) and ``diffusion_sril`` (the same
-checkpoint with ensemble + cognitive offloading). ``BenchConfig.diffusion`` overrides the training settings of the
+checkpoint with ensemble + cognitive offloading); optional ``sril_act_no_sil`` / ``sril_act`` (SRIL's accelerated
+demos and execution with ACT's network: the ``act`` preset trained on the same accelerated demos as the ``sril``
+rows, executed like ``act_te`` / with offloading). ``BenchConfig.diffusion`` overrides the training settings of the
 diffusion checkpoint (it needs more steps than ACT). Every stage of the pipeline is cached under the output folder
 (datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes.
 
@@ -40,7 +42,7 @@ from sril_trl.data.demos import atomic_write_json
 from sril_trl.data.lock import output_lock
 from sril_trl.envs.control import ServoGains, parse_gains
 
-__all__ = ["ROWS", "ROW_NAMES", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
+__all__ = ["ROWS", "ROW_NAMES", "ACCELERATED", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
 
 logger = logging.getLogger(__name__)
 
@@ -53,7 +55,11 @@ ROWS = {
     "diffusion": ("diffusion", "act_chunk"),
     "diffusion_te": ("diffusion", "act_te"),
     "diffusion_sril": ("diffusion", "sril"),
+    "sril_act_no_sil": ("act", "act_te"),
+    "sril_act": ("act", "sril"),
 }
+#: the variants whose checkpoints are trained on the accelerated demos (the others on the raw demos)
+ACCELERATED = ("sril_no_sil", "sril", "sril_act_no_sil", "sril_act")
 ROW_NAMES = {
     "act_chunk": "ACT (No Integration)",
     "act_te": "ACT",
@@ -62,6 +68,8 @@ ROW_NAMES = {
     "diffusion": "Diffusion Policy",
     "diffusion_te": "Diffusion Policy (TE)",
     "diffusion_sril": "Diffusion Policy + offloading",
+    "sril_act_no_sil": "SRIL (ACT net, W/O SIL)",
+    "sril_act": "SRIL (ACT net)",
 }
 
 
@@ -157,6 +165,8 @@ def _accelerated_dataset(cfg: BenchConfig, task: str, raw: Path, method: str, ga
 def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path, tag: str = "") -> Path:
     from sril_trl.train import TrainConfig, train
 
+    if preset != "sril" and data != _raw_dataset(cfg, task):
+        tag = tag or "spam"  # an ACT network on the accelerated demos is not the raw-demo ACT (act_s0)
     run = cfg.work / "runs" / task / (f"{preset}_{tag}_s{seed}" if tag else f"{preset}_s{seed}")
     done = run / "done.json"
     if not done.exists():
@@ -220,7 +230,7 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
         raise ValueError("BenchConfig.gains: give at least one servo setting (e.g. stock)")
     if any(g not in gains for g in sril_gains):
         raise ValueError("BenchConfig.sril_gains must be some of BenchConfig.gains (the baselines run on each)")
-    if any(not g.is_stock for g in sril_gains) and not cfg.resimulate and any(ROWS[v][0] == "sril" for v in cfg.variants):
+    if any(not g.is_stock for g in sril_gains) and not cfg.resimulate and any(v in ACCELERATED for v in cfg.variants):
         raise ValueError("SRIL rows on non-stock servos need demos re-simulated on them: pass --resimulate")
     for method in cfg.downsample:
         if method != "entropy":
@@ -228,7 +238,8 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
     if "entropy" in cfg.downsample and "act" not in {ROWS[v][0] for v in cfg.variants}:
         raise ValueError("the entropy acceleration's proxy is the bench's ACT checkpoint: include an ACT row")
     try:  # a typo in --policy fails here, not after the demos are recorded
-        make_policy("sril", obs=cfg.obs, chunk_size=cfg.chunk_size, d_model=cfg.d_model, **cfg.policy)
+        for preset in dict.fromkeys(["sril"] + [ROWS[v][0] for v in cfg.variants if ROWS[v][0] != "diffusion"]):
+            make_policy(preset, obs=cfg.obs, chunk_size=cfg.chunk_size, d_model=cfg.d_model, **cfg.policy)
     except TypeError as err:
         raise ValueError(f"BenchConfig.policy: {err}") from None
     return gains, sril_gains
@@ -266,8 +277,8 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
 def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[ServoGains], command: str) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    baselines = [v for v in cfg.variants if ROWS[v][0] != "sril"]
-    srils = [v for v in cfg.variants if ROWS[v][0] == "sril"]
+    baselines = [v for v in cfg.variants if v not in ACCELERATED]
+    srils = [v for v in cfg.variants if v in ACCELERATED]
     for task in cfg.tasks:
         raw = _raw_dataset(cfg, task)
         for seed in cfg.train_seeds:
@@ -287,12 +298,16 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                 for gains in sril_gains:
                     data = _accelerated_dataset(cfg, task, raw, method, gains, proxy)
                     tag = _sril_tag(method, gains)
-                    run = _checkpoint(cfg, task, "sril", seed, data, tag=tag)
-                    if cfg.calibrate and "sril" in srils:
-                        _calibrate(cfg, task, run, gains)
+                    accelerated = {}  # preset -> its checkpoint on these demos
                     for variant in srils:
+                        preset, mode = ROWS[variant]
+                        if preset not in accelerated:
+                            accelerated[preset] = _checkpoint(cfg, task, preset, seed, data, tag=tag)
+                            if cfg.calibrate and any(ROWS[v] == (preset, "sril") for v in srils):
+                                _calibrate(cfg, task, accelerated[preset], gains)
                         name = f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json"
-                        report = _evaluate_row(cfg, task, variant, seed, run, gains, cfg.out / "evals" / task / name)
+                        report = _evaluate_row(cfg, task, variant, seed, accelerated[preset], gains,
+                                               cfg.out / "evals" / task / name)
                         rows.append(_row(task, variant, seed, method, gains, report))
     summary = run_summary(command, cfg, rows)
     write_reports(summary, cfg.out)

@@ -1,0 +1,58 @@
+"""The README's fast-execution tables from a ``sril bench`` summary: per task, every row with its stage
+columns pooled over training seeds, the success's 95% Wilson interval, the per-seed success, steps, robot
+time against ACT (TE) on the stock servos, policy calls and the ``sril``-mode rows' COT per seed.
+
+    python benchmarks/fast_table.py benchmarks/results/fast_actnet/summary.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sril_trl.evaluation.bench import row_key, row_name
+from sril_trl.evaluation.table1 import pooled_cells
+
+
+def _mean(values):
+    values = [v for v in values if v is not None and v == v]
+    return sum(values) / len(values) if values else None
+
+
+def task_table(rows: list[dict], task: str) -> str:
+    rows = [r for r in rows if r["task"] == task]
+    keys = list(dict.fromkeys(row_key(r) for r in rows))
+    ref = _mean([r["robot_time_s"] for r in rows if row_key(r) == ("act_te", "none", "stock")])
+    first, second = rows[0]["stage_rates"]
+    lines = [f"**{task}**", "",
+             f"| row | {first} | {second} (success) | 95% CI | per seed | steps | robot time | vs ACT (TE, stock) "
+             "| policy calls | COT |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for key in keys:
+        picked = sorted((r for r in rows if row_key(r) == key), key=lambda r: r["train_seed"])
+        cell = pooled_cells(picked, task, key)
+        low, high = cell["ci95"][second]
+        robot = _mean([r["robot_time_s"] for r in picked])
+        steps = _mean([r["steps_mean"] for r in picked])
+        calls = _mean([r["policy_calls_mean"] for r in picked])
+        per_seed = "/".join(f"{100 * r['success_rate']:.0f}" for r in picked)
+        cot = "/".join(f"{r['offload']['cot']:g}" for r in picked) if picked[0]["offload"].get("mode") == "sril" else "-"
+        lines.append(
+            f"| {row_name(key, keys)} | {100 * cell['rates'][first]:.0f}% | {100 * cell['rates'][second]:.0f}% | "
+            f"{100 * low:.0f}-{100 * high:.0f}% | {per_seed} | "
+            f"{'-' if steps is None else f'{steps:.0f}'} | {'-' if robot is None else f'{robot:.2f} s'} | "
+            f"{'-' if robot is None or ref is None else f'{robot / ref:.2f}x'} | "
+            f"{'-' if calls is None else f'{calls:.0f}'} | {cot} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("summary", type=Path)
+    args = parser.parse_args()
+    rows = json.loads(args.summary.read_text())["rows"]
+    print("\n\n".join(task_table(rows, t) for t in dict.fromkeys(r["task"] for r in rows)))
+
+
+if __name__ == "__main__":
+    main()
