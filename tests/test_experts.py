@@ -140,3 +140,6 @@ def test_resimulated_spam_demos_observe_the_compressed_motion():
     lag_rec = (fast["action"] - fast["observation", "qpos"]).abs().mean()
     assert lag_sim > lag_rec
     assert torch.equal(data["next", "observation", "qpos"][:-1], data["observation", "qpos"][1:])
+    with pytest.raises(ValueError, match=r"^none of the 1 downsampled episodes of transfer_cube succeeds when "
+                                         r"replayed on 'stock' servos: nothing to train on$"):
+        resimulate_demos(broken, "transfer_cube")

@@ -26,6 +26,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from sril_trl.data.demos import split_episodes
+from sril_trl.envs.control import ServoGains
 
 __all__ = ["resimulate_demos"]
 
@@ -61,6 +62,7 @@ def resimulate_demos(
             failed.append(index)
             logger.info("episode %d no longer succeeds when replayed; dropped", index)
     if not kept:
-        raise RuntimeError(f"no downsampled episode of {task} succeeds when replayed")
+        raise ValueError(f"none of the {len(failed)} downsampled episodes of {task} succeeds when replayed on "
+                         f"{ServoGains.resolve(gains).name!r} servos: nothing to train on")
     report = {"kept": len(kept), "failed_episodes": failed, "episodes": len(kept) + len(failed)}
     return torch.cat(kept, 0), report
