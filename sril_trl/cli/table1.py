@@ -14,7 +14,7 @@ def register(sub) -> None:
         "table1", help="lay bench summaries out as the paper's Table I, beside the paper's figures",
         description="Merge sril bench summaries (a row is taken from the first summary that has it) and write "
         "OUT/table.md: the paper's Table I layout with every cell as ours (paper), speed-ups against ACT (TE) of "
-        "the same run, the mean SRIL speed-up over the tasks, and each cell's 95%% interval.",
+        "the same run, the mean SRIL speed-up over the tasks, and each cell's 95 percent interval.",
     )
     p.add_argument("summaries", nargs="+", help="benchmarks/results/<name>/summary.json files")
     p.add_argument("--extra", action="append", default=[], metavar="VARIANT:DOWNSAMPLE:GAINS",
