@@ -5,8 +5,8 @@ on the stock and on the stiff (``high``) servos, trains SRIL on the best fast-ex
 the README's benchmark (ACT's network on every 3rd target, re-simulated on the ``high`` servos, executed
 with SRIL's ensemble and offloading) and prints the side-by-side table. ``--net sril`` trains the paper's
 pattern-augmented network instead; ``--paper-spam`` runs the paper's recipe (the pattern-augmented network
-on the SPAM-downsampled recordings, stock servos). It is ``sril bench`` with small settings; everything is cached under ``--out``, so a second run
-only prints.
+on the SPAM-downsampled recordings, stock servos). It is ``sril bench`` with small settings; everything is
+cached under ``--out``, so a second run only prints.
 """
 from __future__ import annotations
 

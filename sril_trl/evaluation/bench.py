@@ -300,7 +300,7 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                     tag = _sril_tag(method, gains)
                     accelerated = {}  # preset -> its checkpoint on these demos
                     for variant in srils:
-                        preset, mode = ROWS[variant]
+                        preset = ROWS[variant][0]
                         if preset not in accelerated:
                             accelerated[preset] = _checkpoint(cfg, task, preset, seed, data, tag=tag)
                             if cfg.calibrate and any(ROWS[v] == (preset, "sril") for v in srils):
