@@ -22,7 +22,7 @@ def _mean(values):
 def task_table(rows: list[dict], task: str) -> str:
     rows = [r for r in rows if r["task"] == task]
     keys = list(dict.fromkeys(row_key(r) for r in rows))
-    ref = _mean([r["robot_time_s"] for r in rows if row_key(r) == ("act_te", "none", "stock")])
+    ref = (pooled_cells(rows, task, ("act_te", "none", "stock")) or {}).get("robot_time_s")
     first, second = rows[0]["stage_rates"]
     lines = [f"**{task}**", "",
              f"| row | {first} | {second} (success) | 95% CI | per seed | steps | robot time | vs ACT (TE, stock) "
@@ -32,9 +32,8 @@ def task_table(rows: list[dict], task: str) -> str:
         picked = sorted((r for r in rows if row_key(r) == key), key=lambda r: r["train_seed"])
         cell = pooled_cells(picked, task, key)
         low, high = cell["ci95"][second]
-        robot = _mean([r["robot_time_s"] for r in picked])
+        robot, calls = cell["robot_time_s"], cell["policy_calls_mean"]
         steps = _mean([r["steps_mean"] for r in picked])
-        calls = _mean([r["policy_calls_mean"] for r in picked])
         per_seed = "/".join(f"{100 * r['success_rate']:.0f}" for r in picked)
         cot = "/".join(f"{r['offload']['cot']:g}" for r in picked) if picked[0]["offload"].get("mode") == "sril" else "-"
         lines.append(

@@ -165,8 +165,6 @@ def _accelerated_dataset(cfg: BenchConfig, task: str, raw: Path, method: str, ga
 def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path, tag: str = "") -> Path:
     from sril_trl.train import TrainConfig, train
 
-    if preset != "sril" and data != _raw_dataset(cfg, task):
-        tag = tag or "spam"  # an ACT network on the accelerated demos is not the raw-demo ACT (act_s0)
     run = cfg.work / "runs" / task / (f"{preset}_{tag}_s{seed}" if tag else f"{preset}_s{seed}")
     done = run / "done.json"
     if not done.exists():
@@ -302,7 +300,9 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                     for variant in srils:
                         preset = ROWS[variant][0]
                         if preset not in accelerated:
-                            accelerated[preset] = _checkpoint(cfg, task, preset, seed, data, tag=tag)
+                            # only SRIL's SPAM/stock names predate the tags: an ACT net on SPAM is act_spam_s0
+                            name_tag = tag if preset == "sril" else tag or method
+                            accelerated[preset] = _checkpoint(cfg, task, preset, seed, data, tag=name_tag)
                             if cfg.calibrate and any(ROWS[v] == (preset, "sril") for v in srils):
                                 _calibrate(cfg, task, accelerated[preset], gains)
                         name = f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json"
