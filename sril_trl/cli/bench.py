@@ -52,6 +52,9 @@ def register(sub) -> None:
                    help='JSON per-task SRILOffload kwargs, e.g. \'{"transfer_cube": {"cot": 0.8}}\'')
     p.add_argument("--workers", type=positive_int, default=1,
                    help="local processes sharing the episodes of every evaluation (sril eval --workers)")
+    p.add_argument("--train-jobs", type=positive_int, default=1,
+                   help="checkpoints trained side by side, each in its own process with --threads threads "
+                   "(the same tensors as one after the other; at most one per core)")
     p.add_argument("--root", default="benchmarks/results")
     p.add_argument("--cache", default="runs/bench", help="datasets and checkpoints")
     p.set_defaults(func=run)
@@ -71,7 +74,7 @@ def config_from_args(args):
         calibrate=args.calibrate,
         calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
         root=args.root, cache=args.cache, cameras=args.cameras, image_size=args.image_size,
-        workers=args.workers,
+        workers=args.workers, train_jobs=args.train_jobs,
     )
 
 

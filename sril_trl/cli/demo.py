@@ -6,7 +6,8 @@ the README's benchmark (ACT's network on every 3rd target, re-simulated on the `
 with SRIL's ensemble and offloading) and prints the side-by-side table. ``--net sril`` trains the paper's
 pattern-augmented network instead; ``--paper-spam`` runs the paper's recipe (the pattern-augmented network
 on the SPAM-downsampled recordings, stock servos). It is ``sril bench`` with small settings; everything is
-cached under ``--out``, so a second run only prints.
+cached under ``--out``, so a second run only prints. On two cores it trains the two checkpoints side by side
+and shares each evaluation's episodes between two processes (``--jobs``; the same numbers as one process).
 """
 from __future__ import annotations
 
@@ -34,11 +35,17 @@ def register(sub) -> None:
                    help="network of the SRIL rows: act (ACT's, the default) or sril (the paper's pattern-augmented "
                    "one, the default with --paper-spam)")
     p.add_argument("--episodes", type=positive_int, default=10, help="evaluation episodes per row")
+    p.add_argument("--jobs", type=positive_int, default=None,
+                   help="processes: checkpoints trained side by side and evaluation workers (default: 2, or 1 "
+                   "on a one-core machine)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from sril_trl import launcher
     from sril_trl.evaluation.bench import BenchConfig, markdown_table, run_bench
+
+    jobs = args.jobs or min(2, launcher.available_processes())
 
     if args.paper_spam:
         fast = dict(downsample=["spam"], gains=["stock"], resimulate=False)
@@ -51,7 +58,7 @@ def run(args) -> int:
         name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps, **fast,
         variants=["act_chunk", "act_te", *srils],
         batch_size=16, lr=3e-4, chunk_size=50, d_model=128, policy=dict(DEMO_POLICY),
-        root=args.out, cache=args.out,
+        root=args.out, cache=args.out, train_jobs=jobs, workers=jobs,
     )
     summary = run_bench(cfg, command="sril " + shlex.join(sys.argv[1:]))
     print(markdown_table(summary))

@@ -8,7 +8,9 @@ checkpoint with ensemble + cognitive offloading); optional ``sril_act_no_sil`` /
 demos and execution with ACT's network: the ``act`` preset trained on the same accelerated demos as the ``sril``
 rows, executed like ``act_te`` / with offloading). ``BenchConfig.diffusion`` overrides the training settings of the
 diffusion checkpoint (it needs more steps than ACT). Every stage of the pipeline is cached under the output folder
-(datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes.
+(datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes. With ``train_jobs`` > 1 every
+checkpoint is trained first, that many side by side in their own processes
+(:func:`~sril_trl.evaluation.bench_checkpoints.train_checkpoints`: the same tensors as one after the other).
 
 Fast execution: ``downsample`` lists the demo accelerations SRIL is trained on (``spam``, ``strideN``,
 ``entropy``) and ``gains`` the servos (:class:`~sril_trl.envs.control.ServoGains`). The baselines (ACT,
@@ -31,16 +33,18 @@ import logging
 import os
 import platform
 import re
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import torch
 
+from sril_trl import launcher
 from sril_trl.data.demos import atomic_write_json
 from sril_trl.data.lock import output_lock
 from sril_trl.envs.control import ServoGains, parse_gains
+from sril_trl.evaluation.bench_checkpoints import (
+    DIFFUSION_OVERRIDES, CheckpointJob, checkpoint_dir, train_checkpoint, train_checkpoints)
 
 __all__ = ["ROWS", "ROW_NAMES", "ACCELERATED", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
 
@@ -115,6 +119,8 @@ class BenchConfig:
     cache: str = "runs/bench"
     #: local processes sharing the episodes of every evaluation (evaluate(..., workers=N))
     workers: int = 1
+    #: checkpoints trained side by side, each in its own process (1: one after the other)
+    train_jobs: int = 1
     cameras: Sequence[str] = ("top",)
     image_size: Sequence[int] = (120, 160)
 
@@ -162,28 +168,35 @@ def _accelerated_dataset(cfg: BenchConfig, task: str, raw: Path, method: str, ga
     return out
 
 
-def _checkpoint(cfg: BenchConfig, task: str, preset: str, seed: int, data: Path, tag: str = "") -> Path:
-    from sril_trl.train import TrainConfig, train
-
-    run = cfg.work / "runs" / task / (f"{preset}_{tag}_s{seed}" if tag else f"{preset}_s{seed}")
-    done = run / "done.json"
-    if not done.exists():
-        overrides = dict(cfg.diffusion) if preset == "diffusion" else {}
-        pixels = {"cameras": list(cfg.cameras), "image_size": list(cfg.image_size)} if cfg.obs == "pixels" else {}
-        policy = {**cfg.policy, **overrides.pop("policy", {}), **pixels}
-        settings = dict(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, chunk_size=cfg.chunk_size,
-                        d_model=cfg.d_model)
-        train(TrainConfig(
-            data=str(data), preset=preset, obs=cfg.obs, out=str(run), **{**settings, **overrides},
-            policy=policy, seed=seed, task=task, resume=(run / "checkpoint.pt").exists(),
-        ))
-        atomic_write_json({"finished": time.strftime("%Y-%m-%dT%H:%M:%S")}, done)
-    return run
+def _checkpoint_tag(preset: str, method: str, gains: ServoGains) -> str:
+    """The run-folder tag of a ``preset`` checkpoint on the ``method``/``gains`` accelerated demos."""
+    # only SRIL's SPAM/stock names predate the tags: an ACT net on SPAM is act_spam_s0
+    tag = _sril_tag(method, gains)
+    return tag if preset == "sril" else tag or method
 
 
-#: the TrainConfig fields ``BenchConfig.diffusion`` may override ("policy" is merged into ``policy``)
-DIFFUSION_OVERRIDES = ("steps", "batch_size", "lr", "chunk_size", "d_model", "weight_decay", "grad_clip",
-                       "eval_every", "ckpt_every", "policy")
+def _pretrain(cfg: BenchConfig, sril_gains: list[ServoGains]) -> None:
+    """Train every checkpoint the bench needs, ``cfg.train_jobs`` at a time, before any evaluation; the
+    checkpoints on entropy-accelerated demos after the others (their demos need the proxy checkpoint)."""
+    baselines = dict.fromkeys(ROWS[v][0] for v in cfg.variants if v not in ACCELERATED)
+    accelerated = dict.fromkeys(ROWS[v][0] for v in cfg.variants if v in ACCELERATED)
+    for entropy in (False, True):
+        jobs = []
+        for task in cfg.tasks:
+            raw = _raw_dataset(cfg, task)
+            proxy = CheckpointJob(task, "act", cfg.train_seeds[0], raw)
+            if not entropy:
+                jobs += [CheckpointJob(task, p, s, raw) for s in cfg.train_seeds for p in baselines]
+                jobs += [proxy] if accelerated and "entropy" in cfg.downsample else []
+            for method in cfg.downsample if accelerated else ():
+                if (method == "entropy") != entropy:
+                    continue
+                for gains in sril_gains:
+                    data = _accelerated_dataset(cfg, task, raw, method, gains,
+                                                checkpoint_dir(cfg, proxy) if entropy else None)
+                    jobs += [CheckpointJob(task, p, s, data, _checkpoint_tag(p, method, gains))
+                             for s in cfg.train_seeds for p in accelerated]
+        train_checkpoints(cfg, list(dict.fromkeys(jobs)), cfg.train_jobs)
 
 
 def _offload_kwargs(cfg: BenchConfig, task: str, mode: str, run: Path, gains: ServoGains) -> dict:
@@ -219,6 +232,7 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
     unknown = set(cfg.variants) - set(ROWS)
     if unknown:
         raise ValueError(f"unknown variants {sorted(unknown)}; expected some of {list(ROWS)}")
+    launcher.check_local_processes(cfg.train_jobs, "cpu", "train_jobs")
     unknown = set(cfg.diffusion) - set(DIFFUSION_OVERRIDES)
     if unknown:
         raise ValueError(f"BenchConfig.diffusion: unknown training settings {sorted(unknown)}")
@@ -274,6 +288,8 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
 
 def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[ServoGains], command: str) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
+    if cfg.train_jobs > 1:
+        _pretrain(cfg, sril_gains)
     rows = []
     baselines = [v for v in cfg.variants if v not in ACCELERATED]
     srils = [v for v in cfg.variants if v in ACCELERATED]
@@ -283,7 +299,7 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
             runs = {}
             for variant in baselines:
                 preset = ROWS[variant][0]
-                runs.setdefault(preset, _checkpoint(cfg, task, preset, seed, raw))
+                runs.setdefault(preset, train_checkpoint(cfg, CheckpointJob(task, preset, seed, raw)))
                 for gains in all_gains:
                     tag = "" if gains.is_stock else f"_{_tag(gains.name)}"
                     report = _evaluate_row(cfg, task, variant, seed, runs[preset], gains,
@@ -292,7 +308,7 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
             for method in cfg.downsample if srils else ():
                 proxy = None
                 if method == "entropy":  # DemoSpeedup's proxy: a policy trained on the raw demos
-                    proxy = _checkpoint(cfg, task, "act", cfg.train_seeds[0], raw)
+                    proxy = train_checkpoint(cfg, CheckpointJob(task, "act", cfg.train_seeds[0], raw))
                 for gains in sril_gains:
                     data = _accelerated_dataset(cfg, task, raw, method, gains, proxy)
                     tag = _sril_tag(method, gains)
@@ -300,9 +316,8 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                     for variant in srils:
                         preset = ROWS[variant][0]
                         if preset not in accelerated:
-                            # only SRIL's SPAM/stock names predate the tags: an ACT net on SPAM is act_spam_s0
-                            name_tag = tag if preset == "sril" else tag or method
-                            accelerated[preset] = _checkpoint(cfg, task, preset, seed, data, tag=name_tag)
+                            accelerated[preset] = train_checkpoint(
+                                cfg, CheckpointJob(task, preset, seed, data, _checkpoint_tag(preset, method, gains)))
                             if cfg.calibrate and any(ROWS[v] == (preset, "sril") for v in srils):
                                 _calibrate(cfg, task, accelerated[preset], gains)
                         name = f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json"
