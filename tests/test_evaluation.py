@@ -146,13 +146,17 @@ def test_bench_trains_the_diffusion_rows_with_their_own_settings(tmp_path):
 def test_sril_demo_runs_its_bench_at_tiny_size(tmp_path, capsys):
     """`make demo` is `sril demo`: the same command at tiny size prints its Table I rows."""
     from sril_trl.cli import main
+    from sril_trl.launcher import available_processes
 
     assert main(["demo", "--out", str(tmp_path), "--demos", "2", "--steps", "2", "--episodes", "1"]) == 0
     out = capsys.readouterr().out
     for row in ("| ACT [stock] |", "| ACT [high] |", "| SRIL (ACT net) [stride3, high] |",
                 "| SRIL (ACT net, W/O SIL) [stride3, high] |"):
         assert row in out, row
-    rows = json.loads((tmp_path / "demo" / "summary.json").read_text())["rows"]
+    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    rows = summary["rows"]
+    # two processes where two cores are: checkpoints side by side, evaluations sharded
+    assert summary["config"]["train_jobs"] == summary["config"]["workers"] == min(2, available_processes())
     assert {(r["variant"], r["downsample"], r["gains"]) for r in rows} == {
         ("act_chunk", "none", "stock"), ("act_chunk", "none", "high"), ("act_te", "none", "stock"),
         ("act_te", "none", "high"), ("sril_act_no_sil", "stride3", "high"), ("sril_act", "stride3", "high")}

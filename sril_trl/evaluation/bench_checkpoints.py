@@ -5,7 +5,8 @@ preset, training seed, dataset, name tag); :func:`train_checkpoint` trains it in
 ``<cache>/<name>/runs/<task>/<preset>[_<tag>]_s<seed>`` unless its ``done.json`` is there (an interrupted
 training resumes from its ``checkpoint.pt``). :func:`train_checkpoints` trains a list of them ``processes`` at a
 time, each in its own spawned process with the caller's torch thread count, so a checkpoint is the same tensors
-whether it was trained alone or beside others (``sril bench --train-jobs N``).
+whether it was trained alone or beside others (``sril bench --train-jobs N``). As with any spawned process, a
+script that calls it with ``processes`` > 1 needs the ``if __name__ == "__main__":`` guard.
 
 Examples:
     >>> from sril_trl.evaluation.bench import BenchConfig
@@ -82,7 +83,8 @@ def train_checkpoint(cfg, job: CheckpointJob, progress: bool = True) -> Path:
 
 def _train_in_process(cfg, job: CheckpointJob, threads: int, log_level: int) -> str:
     """A worker of :func:`train_checkpoints` (spawned: a fresh interpreter without the caller's logging)."""
-    logging.basicConfig(level=log_level, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s")  # as the CLI does
+    logging.getLogger("sril_trl").setLevel(log_level)
     torch.set_num_threads(threads)
     start = time.monotonic()
     run = train_checkpoint(cfg, job, progress=False)
