@@ -1,9 +1,11 @@
 """Inference latency in SRILOffload (delayed chunks, sync vs async), checked against a step-by-step reference."""
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
+import warnings
 
 import pytest
 import torch
@@ -12,7 +14,7 @@ from torchrl.envs.utils import check_env_specs
 
 from sril_trl.evaluation.metrics import loop_time
 from sril_trl.evaluation.rollout import TimedPolicy
-from sril_trl.transforms.latency import hold_uncovered, measured_delay
+from sril_trl.transforms.latency import hold_uncovered, max_covering, measured_delay
 from sril_trl.transforms.offload import SRILOffload, episode_totals
 from test_offload import (
     ChunkPolicy,
@@ -134,7 +136,9 @@ CHUNKS = {"act_te": random_chunks(seed=11), "act_chunk": random_chunks(seed=12),
 def test_delayed_timeline_matches_the_step_by_step_reference(mode, execution, d):
     K, T = 8, 23
     fn = CHUNKS[mode]
-    transform = SRILOffload(K, mode=mode, m=0.05, cot=0.8, mced=2, mcod=3, delay=d, execution=execution)
+    never = mode == "sril" and (execution, d) == ("sync", 3)
+    with pytest.warns(UserWarning, match="mced=2 never offloads") if never else contextlib.nullcontext():
+        transform = SRILOffload(K, mode=mode, m=0.05, cot=0.8, mced=2, mcod=3, delay=d, execution=execution)
     base, policy, rollout = rollout_of(transform, fn, K, T)
     ref = delayed_reference(fn, 0, K=K, C=14, mode=mode, execution=execution, delays=fixed(d), max_steps=T)
     check_against(rollout, base, ref)
@@ -142,7 +146,7 @@ def test_delayed_timeline_matches_the_step_by_step_reference(mode, execution, d)
     totals = {k: int(v) for k, v in episode_totals(rollout).items()}
     assert totals["control_steps"] == T and totals.get("held_steps", 0) == sum(ref["held"])
     assert totals.get("delay_steps", 0) == d * len(ref["outer"])
-    if mode == "sril" and (execution, d) == ("sync", 3):
+    if never:
         # an outer step of d+1 = 4 steps or more: the previous chunk ends before T+d+1, mced=2 never holds
         assert sum(ref["offloaded"]) == 0
     elif mode == "sril":  # the offloading decisions vary along the episode
@@ -167,6 +171,38 @@ def test_hand_derived_schedules():
     _, _, rollout = rollout_of(SRILOffload(5, mode="act_chunk", delay=1, execution="async"), fn, 5, 12)
     assert rollout["next", "sril", "steps"].squeeze(-1).tolist() == [4, 4, 4]
     assert rollout["next", "sril", "held"].squeeze(-1).tolist() == [1, 0, 0]
+
+
+@pytest.mark.parametrize("K, d, execution, most", [
+    (10, 2, "sync", 3), (10, 2, "async", 4), (8, 3, "sync", 1), (12, 1, "async", 11), (9, 0, "sync", 8)])
+def test_max_covering_is_the_most_predictions_an_offloading_decision_sees(K, d, execution, most):
+    # hand count, K=10, d=2, sync: calls at T, T-3, T-6 cover T+3 (T-9's chunk ends at T); async: calls at
+    # T, T-2, T-4, T-6 cover T+2 (T-8's ends at T+1)
+    assert max_covering(K, d, execution) == most
+    agree = lambda env_id, s, K, C: torch.zeros(K, C, dtype=torch.float64)  # COR = 1: only mced decides
+    for mced, offloads in ((most, True), (most + 1, False)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            transform = SRILOffload(K, mode="sril", cot=0.8, mced=mced, mcod=3, delay=d, execution=execution)
+        base, _, rollout = rollout_of(transform, agree, K, 40)
+        ref = delayed_reference(agree, 0, K=K, C=14, mode="sril", execution=execution, delays=fixed(d), mced=mced,
+                                mcod=3, max_steps=40)
+        check_against(rollout, base, ref)
+        assert (sum(ref["offloaded"]) > 0) is offloads, mced
+
+
+def test_the_default_mced_is_capped_by_the_delay_and_a_larger_one_warns():
+    assert [SRILOffload(50, mode="sril", delay=d, execution=e).mced for d, e in (
+        (0, "sync"), (8, "sync"), (12, "sync"), (12, "async"), ("measured", "sync"))] == [5, 5, 3, 4, 5]
+    assert SRILOffload(4, mode="sril").mced == 3  # min(5, K-1), as before
+    with pytest.warns(UserWarning, match=r"^SRILOffload: mced=5 never offloads with delay=12 \(sync\): at most 3 "
+                                         r"predictions cover the step it decides for$"):
+        SRILOffload(50, mode="sril", mced=5, delay=12)
+    with pytest.warns(UserWarning, match=r"^SRILOffload: mced=8 never offloads: at most 7 predictions cover"):
+        SRILOffload(8, mode="sril", mced=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        SRILOffload(50, mode="act_te", mced=5, delay=12)  # only sril offloads
 
 
 def test_a_chunk_later_than_its_horizon_is_dropped_and_the_robot_holds():

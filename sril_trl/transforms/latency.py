@@ -87,8 +87,8 @@ import torch
 
 from sril_trl.transforms.ensemble import ChunkEnsemble
 
-__all__ = ["EXECUTIONS", "MEASURED", "check_delay", "check_execution", "measured_delay", "DelayedStep",
-           "plan_delayed_step", "hold_uncovered"]
+__all__ = ["EXECUTIONS", "MEASURED", "check_delay", "check_execution", "measured_delay", "max_covering",
+           "DelayedStep", "plan_delayed_step", "hold_uncovered"]
 
 EXECUTIONS = ("sync", "async")
 #: ``delay="measured"``: each call's delay comes from its measured compute time
@@ -119,6 +119,28 @@ def measured_delay(compute_s: torch.Tensor, dt: float) -> torch.Tensor:
         raise ValueError(f"SRILOffload: measured compute times must be finite and >= 0 s, got {compute.tolist()}")
     periods = torch.ceil(compute / dt * (1 - 1e-9))
     return (periods.long() - 1).clamp_min_(0)
+
+
+def max_covering(chunk_size: int, delay: int, execution: str) -> int:
+    """The most predictions that can cover the step an offloading decision looks at, for a fixed ``delay``.
+
+    A chunk of the call on the observation of ``s`` covers ``s+d .. s+K-1`` (it arrives at ``s+d``), and the
+    calls are at least ``d+1`` (sync) or ``d`` (async, ``d >= 1``) steps apart. The decision looks at
+    ``T+d+1`` after a sync call at ``T`` and at ``T+d`` after an async one, so at most
+    ``(K-d-2) // (d+1) + 1`` (sync) or ``(K-1-d) // d + 1`` (async) predictions cover it; ``K-1`` at
+    ``d = 0``. An ``mced`` above this never offloads.
+
+    Examples:
+        >>> max_covering(50, 0, "sync"), max_covering(50, 8, "sync"), max_covering(50, 12, "sync")
+        (49, 5, 3)
+        >>> max_covering(50, 12, "async"), max_covering(10, 10, "async")
+        (4, 0)
+    """
+    K, d = chunk_size, delay
+    if d == 0:
+        return K - 1
+    covering = (K - d - 2) // (d + 1) + 1 if execution == "sync" else (K - 1 - d) // d + 1
+    return max(covering, 0)
 
 
 class DelayedStep(NamedTuple):

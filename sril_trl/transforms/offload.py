@@ -71,6 +71,7 @@ from sril_trl.transforms.latency import (
     DelayedStep,
     check_delay,
     check_execution,
+    max_covering,
     measured_delay,
     plan_delayed_step,
 )
@@ -156,7 +157,9 @@ class SRILOffload(Transform):
         cot (float, optional): cognitive offloading threshold in ``(0, 1]`` (sril).
         mced (int, optional): minimum number of predictions covering ``T+1`` before offloading,
             ``1 <= mced <= K`` (at most ``K-1`` predictions can cover ``T+1``: ``mced = K`` never
-            offloads).
+            offloads). Default ``min(5, K-1)``; with a fixed ``delay`` capped at
+            :func:`~sril_trl.transforms.latency.max_covering` (e.g. 3 for ``K = 50``, ``delay=12`` sync), the
+            most predictions that can then cover the step; a larger value warns that it never offloads.
         mcod (int, optional): maximum cognitive offloading duration (offloaded steps), ``>= 1``.
         action_std (sequence of float or Tensor, optional): ``sigma_j`` for the ``action_dim`` dims
             (training-set std); ``None`` = 1.
@@ -261,13 +264,19 @@ class SRILOffload(Transform):
         if not 0.0 < cot <= 1.0:
             raise ValueError(f"SRILOffload: cot must be in (0, 1], got {cot!r}")
         self.cot = cot
+        self.delay = check_delay(delay)
+        self.execution = check_execution(execution)
+        # with a fixed delay fewer predictions can cover a step (the calls are further apart): the default
+        # asks for as many as can, up to 5, so that a delayed sril can still offload
+        covering = K - 1 if self.delay == MEASURED else max_covering(K, self.delay, self.execution)
         if mced is None:
-            mced = min(5, max(1, K - 1))
+            mced = max(1, min(5, covering))
         self.mced = check_int("mced", mced, low=1, high=K)
-        if self.mced == K and mode == "sril":
+        if self.mced > covering and mode == "sril":
+            late = "" if self.delay in (0, MEASURED) else f" with delay={self.delay} ({self.execution})"
             warnings.warn(
-                f"SRILOffload: mced={K} = chunk_size never offloads (at most K-1 = {K - 1} "
-                "predictions cover the next step)",
+                f"SRILOffload: mced={self.mced} never offloads{late}: at most {covering} "
+                f"{'prediction covers' if covering == 1 else 'predictions cover'} the step it decides for",
                 stacklevel=2,
             )
         self.mcod = check_int("mcod", 10 if mcod is None else mcod, low=1)
@@ -294,8 +303,6 @@ class SRILOffload(Transform):
         self.max_keys = tuple(max_keys)
         self.any_keys = tuple(any_keys)
         self._offload_len = min(self.mcod, K - 1)
-        self.delay = check_delay(delay)
-        self.execution = check_execution(execution)
         self.dt = check_float("dt", dt)
         if self.dt <= 0:
             raise ValueError(f"SRILOffload: dt must be > 0, got {dt!r}")
