@@ -22,8 +22,7 @@ def _weights(run):
 
 
 def _without_timings(rows):
-    timing = ("wall", "loop", "time")
-    return [{k: v for k, v in r.items() if not any(t in k for t in timing)} for r in rows]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "loop_time_s")} for r in rows]  # measured
 
 
 @two_cores

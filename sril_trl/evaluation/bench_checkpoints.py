@@ -113,8 +113,7 @@ def train_checkpoints(cfg, jobs: list[CheckpointJob], processes: int) -> list[Pa
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
                 for future in finished:
-                    if future.exception() is not None:
-                        raise future.exception()
+                    future.result()  # re-raises the worker's exception
                     bar.update(1)
     except BaseException:
         # the other trainings stop too (each resumes from its checkpoint.pt on the next run)
