@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -119,6 +120,15 @@ def test_tiny_bench_writes_the_schema(tmp_path):
     again = run_bench(cfg, command="sril bench --name tiny")
     assert json.loads(json.dumps(again["rows"])) == on_disk["rows"]
     assert "### transfer_cube" in markdown_table(again)
+    # with the cache gone, a task whose evaluations are all there is read back: nothing is recorded or trained
+    shutil.rmtree(tmp_path / "cache")
+    assert json.loads(json.dumps(run_bench(cfg)["rows"])) == on_disk["rows"]
+    assert not (tmp_path / "cache" / "tiny").exists()
+    # a row without its evaluation needs the task's pipeline again
+    more = BenchConfig(**{**cfg.__dict__, "variants": ["act_te", "sril_act"]})
+    rows = run_bench(more)["rows"]
+    assert [r["variant"] for r in rows] == ["act_te", "sril_act"] and rows[0] == on_disk["rows"][1]
+    assert (tmp_path / "cache" / "tiny" / "runs" / "transfer_cube" / "act_spam_s0" / "done.json").exists()
 
 
 def test_bench_trains_the_diffusion_rows_with_their_own_settings(tmp_path):

@@ -8,7 +8,9 @@ checkpoint with ensemble + cognitive offloading); optional ``sril_act_no_sil`` /
 demos and execution with ACT's network: the ``act`` preset trained on the same accelerated demos as the ``sril``
 rows, executed like ``act_te`` / with offloading). ``BenchConfig.diffusion`` overrides the training settings of the
 diffusion checkpoint (it needs more steps than ACT). Every stage of the pipeline is cached under the output folder
-(datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes. With ``train_jobs`` > 1 every
+(datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes; a task whose evaluation JSONs
+are all in the results folder is read back from them without recording or training anything (the cache folder
+may be gone, e.g. on a fresh clone). With ``train_jobs`` > 1 every
 checkpoint is trained first, that many side by side in their own processes
 (:func:`~sril_trl.evaluation.bench_checkpoints.train_checkpoints`: the same tensors as one after the other).
 
@@ -175,7 +177,7 @@ def _checkpoint_tag(preset: str, method: str, gains: ServoGains) -> str:
     return tag if preset == "sril" else tag or method
 
 
-def _pretrain(cfg: BenchConfig, sril_gains: list[ServoGains]) -> None:
+def _pretrain(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[ServoGains]) -> None:
     """Train every checkpoint the bench needs, ``cfg.train_jobs`` at a time, before any evaluation; the
     checkpoints on entropy-accelerated demos after the others (their demos need the proxy checkpoint)."""
     baselines = dict.fromkeys(ROWS[v][0] for v in cfg.variants if v not in ACCELERATED)
@@ -183,6 +185,8 @@ def _pretrain(cfg: BenchConfig, sril_gains: list[ServoGains]) -> None:
     for entropy in (False, True):
         jobs = []
         for task in cfg.tasks:
+            if all(_result_file(cfg, task, *row).exists() for row in _planned_rows(cfg, task, all_gains, sril_gains)):
+                continue
             raw = _raw_dataset(cfg, task)
             proxy = CheckpointJob(task, "act", cfg.train_seeds[0], raw)
             if not entropy:
@@ -289,11 +293,15 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
 def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[ServoGains], command: str) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     if cfg.train_jobs > 1:
-        _pretrain(cfg, sril_gains)
+        _pretrain(cfg, all_gains, sril_gains)
     rows = []
     baselines = [v for v in cfg.variants if v not in ACCELERATED]
     srils = [v for v in cfg.variants if v in ACCELERATED]
     for task in cfg.tasks:
+        done = _finished_rows(cfg, task, all_gains, sril_gains)
+        if done is not None:
+            rows += done
+            continue
         raw = _raw_dataset(cfg, task)
         for seed in cfg.train_seeds:
             runs = {}
@@ -301,9 +309,8 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                 preset = ROWS[variant][0]
                 runs.setdefault(preset, train_checkpoint(cfg, CheckpointJob(task, preset, seed, raw)))
                 for gains in all_gains:
-                    tag = "" if gains.is_stock else f"_{_tag(gains.name)}"
                     report = _evaluate_row(cfg, task, variant, seed, runs[preset], gains,
-                                           cfg.out / "evals" / task / f"{variant}{tag}_s{seed}.json")
+                                           _result_file(cfg, task, variant, seed, "none", gains))
                     rows.append(_row(task, variant, seed, "none", gains, report))
             for method in cfg.downsample if srils else ():
                 proxy = None
@@ -320,13 +327,41 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                                 cfg, CheckpointJob(task, preset, seed, data, _checkpoint_tag(preset, method, gains)))
                             if cfg.calibrate and any(ROWS[v] == (preset, "sril") for v in srils):
                                 _calibrate(cfg, task, accelerated[preset], gains)
-                        name = f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json"
                         report = _evaluate_row(cfg, task, variant, seed, accelerated[preset], gains,
-                                               cfg.out / "evals" / task / name)
+                                               _result_file(cfg, task, variant, seed, method, gains))
                         rows.append(_row(task, variant, seed, method, gains, report))
     summary = run_summary(command, cfg, rows)
     write_reports(summary, cfg.out)
     return summary
+
+
+def _result_file(cfg: BenchConfig, task: str, variant: str, seed: int, method: str, gains: ServoGains) -> Path:
+    """The evaluation JSON of one row (``method`` "none": a baseline on the raw demos)."""
+    if method == "none":
+        tag = "" if gains.is_stock else f"_{_tag(gains.name)}"
+        return cfg.out / "evals" / task / f"{variant}{tag}_s{seed}.json"
+    tag = _sril_tag(method, gains)
+    return cfg.out / "evals" / task / (f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json")
+
+
+def _planned_rows(cfg: BenchConfig, task: str, all_gains: list[ServoGains], sril_gains: list[ServoGains]):
+    """(variant, seed, downsample, gains) of every row of ``task``, in the order the bench runs them."""
+    baselines = [v for v in cfg.variants if v not in ACCELERATED]
+    srils = [v for v in cfg.variants if v in ACCELERATED]
+    for seed in cfg.train_seeds:
+        yield from ((v, seed, "none", g) for v in baselines for g in all_gains)
+        yield from ((v, seed, m, g) for m in (cfg.downsample if srils else ()) for g in sril_gains for v in srils)
+
+
+def _finished_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[dict] | None:
+    """The rows of ``task`` read back from its evaluation JSONs when every one of them is there (nothing is
+    recorded or trained for it then, even if the cache folder is gone); ``None`` otherwise."""
+    planned = [(v, s, m, g, _result_file(cfg, task, v, s, m, g)) for v, s, m, g in
+               _planned_rows(cfg, task, all_gains, sril_gains)]
+    if not all(path.exists() for *_, path in planned):
+        return None
+    logger.info("%s: every evaluation is in %s; nothing to train", task, cfg.out / "evals" / task)
+    return [_row(task, v, s, m, g, json.loads(path.read_text())) for v, s, m, g, path in planned]
 
 
 def run_summary(command: str, cfg, rows: list[dict]) -> dict:
