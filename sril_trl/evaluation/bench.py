@@ -185,7 +185,7 @@ def _pretrain(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[Se
     for entropy in (False, True):
         jobs = []
         for task in cfg.tasks:
-            if all(_result_file(cfg, task, *row).exists() for row in _planned_rows(cfg, task, all_gains, sril_gains)):
+            if _task_evaluated(cfg, task, all_gains, sril_gains):
                 continue
             raw = _raw_dataset(cfg, task)
             proxy = CheckpointJob(task, "act", cfg.train_seeds[0], raw)
@@ -353,15 +353,19 @@ def _planned_rows(cfg: BenchConfig, task: str, all_gains: list[ServoGains], sril
         yield from ((v, seed, m, g) for m in (cfg.downsample if srils else ()) for g in sril_gains for v in srils)
 
 
+def _task_evaluated(cfg: BenchConfig, task: str, all_gains, sril_gains) -> bool:
+    """Whether every row of ``task`` has its evaluation JSON (then nothing is recorded or trained for it)."""
+    return all(_result_file(cfg, task, *row).exists() for row in _planned_rows(cfg, task, all_gains, sril_gains))
+
+
 def _finished_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[dict] | None:
-    """The rows of ``task`` read back from its evaluation JSONs when every one of them is there (nothing is
-    recorded or trained for it then, even if the cache folder is gone); ``None`` otherwise."""
-    planned = [(v, s, m, g, _result_file(cfg, task, v, s, m, g)) for v, s, m, g in
-               _planned_rows(cfg, task, all_gains, sril_gains)]
-    if not all(path.exists() for *_, path in planned):
+    """The rows of ``task`` read back from its evaluation JSONs when every one of them is there (even if the
+    cache folder is gone); ``None`` otherwise."""
+    if not _task_evaluated(cfg, task, all_gains, sril_gains):
         return None
     logger.info("%s: every evaluation is in %s; nothing to train", task, cfg.out / "evals" / task)
-    return [_row(task, v, s, m, g, json.loads(path.read_text())) for v, s, m, g, path in planned]
+    return [_row(task, *row, json.loads(_result_file(cfg, task, *row).read_text()))
+            for row in _planned_rows(cfg, task, all_gains, sril_gains)]
 
 
 def run_summary(command: str, cfg, rows: list[dict]) -> dict:
