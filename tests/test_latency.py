@@ -34,15 +34,19 @@ def delayed_reference(fn, env_id, *, K, C, A=14, mode, execution, delays, m=0.05
                       max_steps=20):
     """The timeline of sril_trl.transforms.latency, one control step at a time, with an explicit list of the
     chunks received so far. ``delays(call, t)``: the delay of the episode's call number ``call`` made on the
-    observation of step ``t``. The start command is ToyEnv's, zeros."""
-    chunks = []  # (call step s, first step it may drive, chunk), in arrival order
-    t, call, last = 0, 0, torch.zeros(A, dtype=torch.float64)
+    observation of world step ``t``. The start command is ToyEnv's, zeros.
+
+    Two clocks: the world's ``t`` and the plan's ``p``. A chunk predicts plan steps from the one of its call.
+    In async the plan moves with the world (``p == t``); in sync it stops while the robot waits, so the
+    held steps do not move it."""
+    chunks = []  # (plan step of the call, first plan step it may drive, chunk), in arrival order
+    t, p, call, last = 0, 0, 0, torch.zeros(A, dtype=torch.float64)
     out = {"actions": [], "skips": [], "outer": [], "held": [], "cors": [], "delays": [], "offloaded": []}
 
     def covering(u):
         return [c[u - s, :A] for s, first, c in chunks if first <= u < s + K]
 
-    def command(u):  # None: nothing covers step u (hold)
+    def command(u):  # None: nothing covers plan step u (hold)
         preds = covering(u)
         if not preds:
             return None
@@ -55,9 +59,9 @@ def delayed_reference(fn, env_id, *, K, C, A=14, mode, execution, delays, m=0.05
             return 0.0, 0
         return math.exp(-float(torch.stack(preds).std(0, unbiased=False).mean())), len(preds)
 
-    def join(chunk, d):
+    def join(chunk, first):
         nonlocal chunks
-        entry = (t, t + d, chunk)
+        entry = (p, first, chunk)
         chunks = [entry] if mode == "act_chunk" else chunks + [entry]
 
     while True:
@@ -65,20 +69,20 @@ def delayed_reference(fn, env_id, *, K, C, A=14, mode, execution, delays, m=0.05
         call += 1
         chunk = fn(env_id, t, K, C).float().double()  # what the policy hands over (float32)
         if execution == "sync" or d == 0:
-            plan = [None] * d  # the robot waits
-            join(chunk, d)
-            plan.append(command(t + d))
-            cor, count = cor_and_count(t + d + 1)
-            room, own = K - d - 1, d + 1
+            plan = [None] * d  # the robot waits, and the plan with it
+            join(chunk, p)  # the whole chunk: its first prediction is for the plan step the robot is at
+            plan.append(command(p))
+            cor, count = cor_and_count(p + 1)
+            room, own, waits = K - 1, d + 1, d
         else:
-            plan = [command(t + i) for i in range(d)]  # the chunks already received
-            join(chunk, d)
-            cor, count = cor_and_count(t + d)
-            room, own = K - 2 * d, d
+            plan = [command(p + i) for i in range(d)]  # the chunks already received
+            join(chunk, p + d)  # its predictions for the d steps run meanwhile are past
+            cor, count = cor_and_count(p + d)
+            room, own, waits = K - 2 * d, d, 0
         room = max(room, 0)
         extra = {"act_te": 0, "act_chunk": room,
                  "sril": min(mcod, room) if cor > cot and count >= mced else 0}[mode]
-        plan += [command(t + len(plan) + i) for i in range(extra)]
+        plan += [command(p + len(plan) - waits + i) for i in range(extra)]
         steps = held = 0
         done = False
         for i, action in enumerate(plan):
@@ -92,6 +96,7 @@ def delayed_reference(fn, env_id, *, K, C, A=14, mode, execution, delays, m=0.05
             if t >= max_steps:
                 done = True
                 break
+        p += max(0, steps - waits)
         for key, value in (("outer", steps), ("held", held), ("cors", cor), ("delays", d),
                            ("offloaded", max(0, steps - own))):
             out[key].append(value)
@@ -131,13 +136,30 @@ CHUNKS = {"act_te": random_chunks(seed=11), "act_chunk": random_chunks(seed=12),
           "sril": regime_chunks(seed=13, noisy=0.5, period=4)}
 
 
+def still_regime_chunks(seed=0, calm=0.01, noisy=0.5, period=4):
+    """A fixed target + noise whose scale alternates every ``period`` world steps. regime_chunks' trajectory
+    is indexed by the world step, which a sync plan does not follow (its clock stops while the robot waits),
+    so there the older chunks would disagree by construction and sril would never offload."""
+
+    def fn(env_id, s, K, C):
+        g = torch.Generator().manual_seed(seed * 100_003 + env_id * 1009 + s)
+        scale = calm if ((s // period) + env_id) % 2 == 0 else noisy
+        return torch.sin(torch.arange(C, dtype=torch.float64)).expand(K, C) + scale * torch.randn(
+            K, C, generator=g, dtype=torch.float64)
+
+    return fn
+
+
+SYNC_CHUNKS = {**CHUNKS, "sril": still_regime_chunks(seed=13)}
+
+
 @pytest.mark.parametrize("mode, execution, d", list(itertools.product(
     ("act_te", "act_chunk", "sril"), ("sync", "async"), (0, 1, 3))))
 def test_delayed_timeline_matches_the_step_by_step_reference(mode, execution, d):
     K, T = 8, 23
-    fn = CHUNKS[mode]
-    never = mode == "sril" and (execution, d) == ("sync", 3)
-    with pytest.warns(UserWarning, match="mced=2 never offloads") if never else contextlib.nullcontext():
+    fn = (SYNC_CHUNKS if execution == "sync" else CHUNKS)[mode]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # mced=2 can be met in every case (sync: 7 cover, async d=3: 2)
         transform = SRILOffload(K, mode=mode, m=0.05, cot=0.8, mced=2, mcod=3, delay=d, execution=execution)
     base, policy, rollout = rollout_of(transform, fn, K, T)
     ref = delayed_reference(fn, 0, K=K, C=14, mode=mode, execution=execution, delays=fixed(d), max_steps=T)
@@ -146,11 +168,41 @@ def test_delayed_timeline_matches_the_step_by_step_reference(mode, execution, d)
     totals = {k: int(v) for k, v in episode_totals(rollout).items()}
     assert totals["control_steps"] == T and totals.get("held_steps", 0) == sum(ref["held"])
     assert totals.get("delay_steps", 0) == d * len(ref["outer"])
-    if never:
-        # an outer step of d+1 = 4 steps or more: the previous chunk ends before T+d+1, mced=2 never holds
-        assert sum(ref["offloaded"]) == 0
-    elif mode == "sril":  # the offloading decisions vary along the episode
+    if mode == "sril":  # the offloading decisions vary along the episode
         assert 0 < sum(ref["offloaded"]) and min(ref["offloaded"]) == 0
+
+
+@pytest.mark.parametrize("mode", ["act_te", "act_chunk", "sril"])
+@pytest.mark.parametrize("d", [1, 3])
+def test_sync_executes_the_undelayed_plan_after_each_wait(mode, d):
+    # a blocking call costs d held steps and nothing else: the commands executed between the waits are the
+    # undelayed loop's, given the same observations (the toy policy's chunks depend on the world step, so
+    # feed the undelayed run the world steps the delayed run observed)
+    K, T = 8, 40
+    fn = SYNC_CHUNKS[mode]
+    kwargs = dict(mode=mode, m=0.05, cot=0.8, mced=2, mcod=3)
+    base, _, rollout = rollout_of(SRILOffload(K, **kwargs, delay=d, execution="sync"), fn, K, T)
+    steps = rollout["next", "sril", "steps"].squeeze(-1).tolist()
+    held = rollout["next", "sril", "held"].squeeze(-1).tolist()
+    assert held[:-1] == [d] * (len(held) - 1)  # every call waits d steps (the last may be cut by the limit)
+    calls = [sum(steps[:i]) for i in range(len(steps))]  # the world step of each call's observation
+    moved = [s - h for s, h in zip(steps, held)]
+    plan_steps = [sum(moved[:i]) for i in range(len(moved))]
+    observed = dict(zip(plan_steps, calls))  # undelayed call at plan step -> the world step it should see
+    undelayed_fn = lambda env_id, t, K, C: fn(env_id, observed[t], K, C)
+    ubase, _, urollout = rollout_of(SRILOffload(K, **kwargs), undelayed_fn, K, sum(moved))
+    # the same outer steps (a call whose wait the episode limit cut moved the plan by none)
+    assert urollout["next", "sril", "steps"].squeeze(-1).tolist() == [m for m in moved if m]
+    executed, undelayed = executed_actions(base), executed_actions(ubase)
+    keep = torch.tensor([i - c >= d for c, n in zip(calls, steps) for i in range(c, c + n)])
+    torch.testing.assert_close(executed[keep], undelayed[: int(keep.sum())], rtol=0, atol=1e-6)
+    first = [c + d for c in calls if c + d < T]  # after each wait: the new chunk's first prediction ...
+    if mode == "act_chunk":  # ... alone (open loop) ...
+        for c in calls[: len(first)]:
+            torch.testing.assert_close(executed[c + d], fn(0, c, K, 14)[0].double(), rtol=0, atol=1e-6)
+    else:  # ... or ensembled with the older predictions for the same plan step
+        ref = delayed_reference(fn, 0, K=K, C=14, mode=mode, execution="sync", delays=fixed(d), max_steps=T)
+        torch.testing.assert_close(executed[first], torch.stack(ref["actions"])[first], rtol=0, atol=1e-5)
 
 
 def test_hand_derived_schedules():
@@ -162,7 +214,10 @@ def test_hand_derived_schedules():
         assert rollout["next", "sril", "steps"].squeeze(-1).tolist() == steps
         assert rollout["next", "sril", "held"].squeeze(-1).tolist() == held
         c = {s: fn(0, s, 4, 14).float().double() for s in range(0, 9)}
-        expected = {"sync": [0, 0, c[0][2], c[0][2], c[0][2], c[3][2], c[3][2], c[3][2], c[6][2]],
+        w = [math.exp(0.01 * k) for k in range(3)]  # act_te's m = -0.01: w_k = exp(0.01 k), k = 0 the newest
+        plan1 = (w[1] * c[0][1] + w[0] * c[3][0]) / (w[1] + w[0])  # sync: both waited for plan step 1
+        plan2 = (w[2] * c[0][2] + w[1] * c[3][1] + w[0] * c[6][0]) / sum(w)
+        expected = {"sync": [0, 0, c[0][0], c[0][0], c[0][0], plan1, plan1, plan1, plan2],
                     "async": [0, 0, c[0][2], c[0][3], c[2][2], c[2][3], c[4][2], c[4][3], c[6][2]]}[execution]
         expected = torch.stack([torch.zeros(14, dtype=torch.float64) if isinstance(e, int) else e for e in expected])
         torch.testing.assert_close(executed_actions(base), expected, rtol=0, atol=1e-6)
@@ -174,10 +229,10 @@ def test_hand_derived_schedules():
 
 
 @pytest.mark.parametrize("K, d, execution, most", [
-    (10, 2, "sync", 3), (10, 2, "async", 4), (8, 3, "sync", 1), (12, 1, "async", 11), (9, 0, "sync", 8)])
+    (10, 2, "sync", 9), (10, 2, "async", 4), (8, 3, "sync", 7), (12, 1, "async", 11), (9, 0, "sync", 8)])
 def test_max_covering_is_the_most_predictions_an_offloading_decision_sees(K, d, execution, most):
-    # hand count, K=10, d=2, sync: calls at T, T-3, T-6 cover T+3 (T-9's chunk ends at T); async: calls at
-    # T, T-2, T-4, T-6 cover T+2 (T-8's ends at T+1)
+    # hand count, K=10, d=2, async: calls at T, T-2, T-4, T-6 cover T+2 (T-8's ends at T+1); sync: on the plan's
+    # clock the calls are one step apart, as without a delay: calls at plan steps P, P-1, .., P-8 cover P+1
     assert max_covering(K, d, execution) == most
     agree = lambda env_id, s, K, C: torch.zeros(K, C, dtype=torch.float64)  # COR = 1: only mced decides
     for mced, offloads in ((most, True), (most + 1, False)):
@@ -193,28 +248,32 @@ def test_max_covering_is_the_most_predictions_an_offloading_decision_sees(K, d, 
 
 def test_the_default_mced_is_capped_by_the_delay_and_a_larger_one_warns():
     assert [SRILOffload(50, mode="sril", delay=d, execution=e).mced for d, e in (
-        (0, "sync"), (8, "sync"), (12, "sync"), (12, "async"), ("measured", "sync"))] == [5, 5, 3, 4, 5]
+        (0, "sync"), (8, "sync"), (12, "sync"), (8, "async"), (12, "async"), ("measured", "async"))] == [5, 5, 5, 5, 4, 5]
     assert SRILOffload(4, mode="sril").mced == 3  # min(5, K-1), as before
-    with pytest.warns(UserWarning, match=r"^SRILOffload: mced=5 never offloads with delay=12 \(sync\): at most 3 "
+    with pytest.warns(UserWarning, match=r"^SRILOffload: mced=5 never offloads with delay=12 \(async\): at most 4 "
                                          r"predictions cover the step it decides for$"):
-        SRILOffload(50, mode="sril", mced=5, delay=12)
+        SRILOffload(50, mode="sril", mced=5, delay=12, execution="async")
     with pytest.warns(UserWarning, match=r"^SRILOffload: mced=8 never offloads: at most 7 predictions cover"):
         SRILOffload(8, mode="sril", mced=8)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        SRILOffload(50, mode="act_te", mced=5, delay=12)  # only sril offloads
+        SRILOffload(50, mode="act_te", mced=5, delay=12, execution="async")  # only sril offloads
+        SRILOffload(50, mode="sril", mced=5, delay=12)  # sync: the delay does not thin the ensemble
 
 
-def test_a_chunk_later_than_its_horizon_is_dropped_and_the_robot_holds():
+def test_a_chunk_later_than_its_horizon_is_dropped_in_async_and_waited_for_in_sync():
     K, d, T = 3, 4, 14
+    fn = random_chunks(seed=15)
     for execution in ("sync", "async"):
-        base, _, rollout = rollout_of(SRILOffload(K, mode="act_te", delay=d, execution=execution),
-                                      random_chunks(seed=15), K, T)
-        assert executed_actions(base).eq(0).all()  # ToyEnv's start command, held for the whole episode
-        assert int(episode_totals(rollout)["held_steps"]) == T
-        ref = delayed_reference(random_chunks(seed=15), 0, K=K, C=14, mode="act_te", execution=execution,
-                                delays=fixed(d), max_steps=T)
+        base, _, rollout = rollout_of(SRILOffload(K, mode="act_te", m=0.05, delay=d, execution=execution), fn, K, T)
+        ref = delayed_reference(fn, 0, K=K, C=14, mode="act_te", execution=execution, delays=fixed(d), max_steps=T)
         check_against(rollout, base, ref)
+        if execution == "async":  # the world moved past the whole chunk: ToyEnv's start command, held throughout
+            assert executed_actions(base).eq(0).all()
+            assert int(episode_totals(rollout)["held_steps"]) == T
+        else:  # the robot waited 4 steps, then starts the chunk from its first prediction
+            assert rollout["next", "sril", "held"].squeeze(-1).tolist() == [4, 4, 4]
+            torch.testing.assert_close(executed_actions(base)[4], fn(0, 0, K, 14)[0].double(), rtol=0, atol=1e-6)
 
 
 def test_hold_repeats_positions_without_velocity_feedforward():
@@ -484,6 +543,16 @@ def test_tiny_latency_sweep_writes_rows_and_reuses_its_cache(tmp_path, monkeypat
     # a cached result of other settings is refused, not reused
     with pytest.raises(sweep.StaleResultError, match=r"act_chunk_d0_act_s3.json was made with other settings"):
         sweep.run_latency_sweep(sweep.LatencySweepConfig(**{**cfg.__dict__, "episodes": 2}))
+    # so is a delayed sync result of the earlier timeline (it skipped the waited predictions): its settings lack
+    # the sync timeline's name; async results and d = 0 were not affected and carry none
+    old_sync = out / "evals" / "transfer_cube" / "act_te_sync_d2_act_s3.json"
+    report = json.loads(old_sync.read_text())
+    assert report["sweep_settings"].pop("sync") == "plan waits"
+    assert "sync" not in json.loads((out / "evals" / "transfer_cube" / "act_te_async_d2_act_s3.json").read_text())[
+        "sweep_settings"]
+    old_sync.write_text(json.dumps(report))
+    with pytest.raises(sweep.StaleResultError, match=r"act_te_sync_d2_act_s3.json was made with other settings"):
+        sweep.run_latency_sweep(cfg)
 
 
 def test_latency_sweep_cli(tmp_path, capsys):

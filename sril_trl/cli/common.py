@@ -78,8 +78,9 @@ def add_latency_arguments(parser: argparse.ArgumentParser) -> None:
                    help="control steps between the observation a call sees and its chunk's arrival: an int >= 0, or "
                    "'measured' (ceil(call time / DT) - 1 per call) (default: 0, the world waits for the policy)")
     g.add_argument("--execution", choices=("sync", "async"), default="sync",
-                   help="during the delay: sync holds the last command, async executes the chunks already received "
-                   "(default: sync; the same for --delay 0)")
+                   help="during the delay: sync holds the last command and then starts the chunk from its first action "
+                   "(the blocking loop), async executes the chunks already received (default: sync; the same "
+                   "for --delay 0)")
 
 
 def json_object(text: str) -> dict:

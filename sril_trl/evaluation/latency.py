@@ -33,7 +33,7 @@ from sril_trl.data.demos import atomic_write_json
 from sril_trl.data.lock import output_lock
 from sril_trl.errors import UserError
 from sril_trl.evaluation.bench import ROW_NAMES, ROWS, run_summary
-from sril_trl.transforms.latency import EXECUTIONS, MEASURED, check_delay
+from sril_trl.transforms.latency import EXECUTIONS, MEASURED, SYNC_TIMELINE, check_delay
 
 __all__ = ["DEFAULT_DELAYS", "LatencySweepConfig", "run_latency_sweep", "result_name", "markdown_table",
            "StaleResultError"]
@@ -162,7 +162,7 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
             for execution in cfg.executions:
                 for delay in cfg.delays:  # d = 0: one file, evaluated under the first execution, reused
                     path = cfg.out / "evals" / cfg.task / f"{result_name(variant, execution, delay, tag)}.json"
-                    settings = _settings(cfg, variant, run, gains)
+                    settings = _settings(cfg, variant, run, gains, execution if delay != 0 else "sync", delay)
                     report = _cached(path, settings)
                     if report is None:
                         if policy is None:
@@ -179,12 +179,15 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
     return summary
 
 
-def _settings(cfg: LatencySweepConfig, variant: str, run: Path, gains) -> dict:
+def _settings(cfg: LatencySweepConfig, variant: str, run: Path, gains, execution: str, delay) -> dict:
     """What decides an evaluation's result besides (variant, execution, delay): checked on reuse."""
-    return {"checkpoint": str(run), "episodes": cfg.episodes, "eval_seed": cfg.eval_seed, "max_steps": cfg.max_steps,
-            "gains": None if gains is None else gains.name,
-            "offload": dict(cfg.offload) if ROWS[variant][1] == "sril" else {},
-            "calibration": cfg.calibration and ROWS[variant][1] == "sril"}
+    settings = {"checkpoint": str(run), "episodes": cfg.episodes, "eval_seed": cfg.eval_seed,
+                "max_steps": cfg.max_steps, "gains": None if gains is None else gains.name,
+                "offload": dict(cfg.offload) if ROWS[variant][1] == "sril" else {},
+                "calibration": cfg.calibration and ROWS[variant][1] == "sril"}
+    if execution == "sync" and delay != 0:  # refuses a result of the old sync, which skipped the waited steps
+        settings["sync"] = SYNC_TIMELINE
+    return settings
 
 
 def _cached(path: Path, settings: dict) -> dict | None:

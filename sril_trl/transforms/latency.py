@@ -8,51 +8,61 @@ control steps later, and the steps in between run on what the robot already has.
 ``d = 0``) and ``execution="sync" | "async"``. This module is its timeline (:func:`plan_delayed_step`),
 the same for the three modes.
 
-The timeline of one outer step (one policy call on the observation of step ``T``; its chunk ``c_T``
-predicts steps ``T .. T+K-1``):
+Two clocks: the world's (control steps, robot time) and the plan's (the step of the demonstration-time
+plan that the ensemble's buffer index 0 stands for). Without a delay they move together.
 
-* The chunk joins the ensemble at step ``T+d``. Its predictions for ``T .. T+d-1`` are dropped, because
-  they are already in the past when it arrives. A call that ends during control period ``T+d`` drives
-  step ``T+d``. That is the undelayed loop's convention too: there a call shorter than DT drives its own
-  step.
-* ``sync`` (the loop blocks): steps ``T .. T+d-1`` hold the last command (the robot waits and the world
-  moves on). Then the chunk joins, step ``T+d`` runs from the ensemble, and the mode's extra steps follow
-  in the same outer step. act_te has none. act_chunk runs the rest of the chunk, ``K-d-1`` steps. sril
-  runs ``min(mcod, K-d-1)`` offloaded steps when ``COR_{T+d+1} > cot`` and ``mced`` predictions cover
-  ``T+d+1``. The outer step is ``d + 1 + E`` steps and returns the observation after its last step.
-* ``async`` (inference runs beside execution; RTC's setting), ``d >= 1``: steps ``T .. T+d-1`` run from
-  the ensemble of the chunks already in the buffer, holding the last command where none covers a step.
-  The chunk joins at ``T+d``, and the outer step returns the observation of ``T+d``, on which the next
-  call starts at once. In steady state the robot never waits. Extra steps can run before that next call:
-  act_te has none. sril offloads ``min(mcod, K-2d)`` steps when ``COR_{T+d} > cot`` and ``mced``
-  predictions cover ``T+d``. act_chunk runs the chunk open loop for ``K-2d`` steps and leaves its last
-  ``d`` for the next call's flight, so that a call with the same delay delivers as the chunk runs out
-  (LeRobot's async inference with the ideal queue threshold). The outer step is ``d + E`` steps. In both
-  modes the ``d`` in-flight steps of the next call stay inside the newest chunk: ``d + E + d <= K``.
+The timeline of one outer step (one policy call on the observation of world step ``T``; its chunk ``c_T``
+predicts ``K`` consecutive plan steps from the one the robot is at):
+
+* ``sync`` (the standard blocking loop: pi0's synchronous execution, LeRobot's default evaluation): steps
+  ``T .. T+d-1`` hold the last command while the policy computes. The robot stands still, and so does
+  the plan's clock: the world (a conveyor, a falling object) moves on. The chunk then joins the ensemble
+  whole, at the plan step where the call was made, and step ``T+d`` executes its first prediction
+  (ensembled with the older chunks' predictions for that plan step, which waited as well). The mode's
+  extra steps follow in the same outer step, exactly as without a delay: act_te has none, act_chunk runs
+  the rest of the chunk (``K-1`` steps), sril runs ``min(mcod, K-1)`` offloaded steps when ``COR`` of the
+  next plan step passes ``cot`` and ``mced`` predictions cover it. The outer step is ``d + 1 + E`` steps
+  and returns the observation after its last step. So a delay only costs waiting: the executed commands
+  are the undelayed loop's (on the observations the world presents), with ``d`` held steps before each
+  call's first one.
+* ``async`` (inference runs beside execution; Real-Time Chunking's setting), ``d >= 1``: the chunk joins
+  the ensemble at world step ``T+d``, and its predictions for ``T .. T+d-1`` are dropped, because they are
+  already in the past when it arrives (a call that ends during control period ``T+d`` drives step
+  ``T+d``, the undelayed loop's convention too). Steps ``T .. T+d-1`` run from the ensemble of the chunks
+  already in the buffer, holding the last command where none covers a step. The outer step returns the
+  observation of ``T+d``, on which the next call starts at once. In steady state the robot never waits.
+  Extra steps can run before that next call: act_te has none. sril offloads ``min(mcod, K-2d)`` steps when
+  ``COR_{T+d} > cot`` and ``mced`` predictions cover ``T+d``. act_chunk runs the chunk open loop for
+  ``K-2d`` steps and leaves its last ``d`` for the next call's flight, so that a call with the same delay
+  delivers as the chunk runs out (LeRobot's async inference with the ideal queue threshold). The outer step
+  is ``d + E`` steps, and the ``d`` in-flight steps of the next call stay inside the newest chunk:
+  ``d + E + d <= K``. A chunk that arrives ``d >= K`` steps late is dropped whole, and the robot holds.
 * ``d = 0``: both modes are the undelayed loop. The chunk joins at ``T``, step ``T`` runs from it, then
   the mode's extra steps run (``E <= K-1``). A fixed ``delay=0`` takes the transform's undelayed code path.
-* The first call of an episode has an empty buffer. In async it holds the start command for its ``d``
-  steps (the robot is switched on and waits for its first chunk), as sync does.
+* The first call of an episode has an empty buffer: both modes hold the start command for its ``d`` steps
+  (the robot is switched on and waits for its first chunk).
 * A held step repeats the last position command (``("observation", "last_action")`` at the call, or the
   last step executed before it in the same outer step), with zero velocity feed-forward in the dims past
-  that command's width. A chunk that arrives ``d >= K`` steps late is dropped whole, and the robot holds.
+  that command's width.
 * Offloaded steps call nothing, so they add no delay. Only the last step of an outer step is rendered.
   ``("sril", "steps")`` counts every executed step, held ones included. ``("sril", "offloaded")`` counts
   the extra steps ``E``. ``("sril", "delay")`` and ``("sril", "held")`` hold ``d`` and the held steps.
 
-Worked example: act_te, K = 4, d = 2. ``cT[i]`` is the prediction of the call at ``T`` for step ``T+i``,
-and ``h`` is the start command.
+Worked example: act_te, K = 4, d = 2. ``cT[i]`` is the prediction of the call on the observation of world
+step ``T`` for its ``i``-th plan step, ``{..}`` an ensemble, ``h`` the start command and ``h'`` the
+command of the step before the call.
 
-====  ==================  ===============================  ===============================
-call  observation of      sync: step (command)             async: step (command)
-====  ==================  ===============================  ===============================
-1     0                   0 h, 1 h, 2 c0[2]                0 h, 1 h; c0 joins at 2
-2     sync 3, async 2     3 c0[2], 4 c0[2], 5 c3[2]        2 c0[2], 3 c0[3]; c2 joins at 4
-3     sync 6, async 4     6 c3[2], 7 c3[2], 8 c6[2]        4 c2[2], 5 c2[3]; c4 joins at 6
-====  ==================  ===============================  ===============================
+====  ==================  =====================================  ===============================
+call  observation of      sync: step (command)                   async: step (command)
+====  ==================  =====================================  ===============================
+1     0                   0 h, 1 h, 2 c0[0]                      0 h, 1 h; c0 joins at 2
+2     sync 3, async 2     3 h', 4 h', 5 {c0[1], c3[0]}           2 c0[2], 3 c0[3]; c2 joins at 4
+3     sync 6, async 4     6 h', 7 h', 8 {c0[2], c3[1], c6[0]}    4 c2[2], 5 c2[3]; c4 joins at 6
+====  ==================  =====================================  ===============================
 
-Sync waits 2 of every 3 steps. Async keeps moving (2 steps per call, and nothing is held after the first
-call), but every step it executes was predicted from an observation ``d`` to ``2d-1`` steps old.
+Sync waits 2 of every 3 steps and executes the undelayed loop's plan (every prediction at the plan step it
+was made for). Async keeps moving (2 steps per call, and nothing is held after the first call), but every
+step it executes was predicted from an observation ``d`` to ``2d-1`` steps old.
 
 Loop time (:func:`sril_trl.evaluation.metrics.loop_time`): with a delay, the waiting is already inside the
 robot's steps (the held steps of sync; in async the robot does not wait), so the compute is not added a
@@ -87,12 +97,15 @@ import torch
 
 from sril_trl.transforms.ensemble import ChunkEnsemble
 
-__all__ = ["EXECUTIONS", "MEASURED", "check_delay", "check_execution", "measured_delay", "max_covering",
+__all__ = ["EXECUTIONS", "MEASURED", "SYNC_TIMELINE", "check_delay", "check_execution", "measured_delay", "max_covering",
            "DelayedStep", "plan_delayed_step", "hold_uncovered"]
 
 EXECUTIONS = ("sync", "async")
 #: ``delay="measured"``: each call's delay comes from its measured compute time
 MEASURED = "measured"
+#: the sync timeline, as cached results name it: the plan waits with the robot (the results of the earlier
+#: sync, which skipped the waited predictions, lack it and are refused)
+SYNC_TIMELINE = "plan waits"
 
 
 def check_delay(delay) -> int | str:
@@ -124,23 +137,22 @@ def measured_delay(compute_s: torch.Tensor, dt: float) -> torch.Tensor:
 def max_covering(chunk_size: int, delay: int, execution: str) -> int:
     """The most predictions that can cover the step an offloading decision looks at, for a fixed ``delay``.
 
-    A chunk of the call on the observation of ``s`` covers ``s+d .. s+K-1`` (it arrives at ``s+d``), and the
-    calls are at least ``d+1`` (sync) or ``d`` (async, ``d >= 1``) steps apart. The decision looks at
-    ``T+d+1`` after a sync call at ``T`` and at ``T+d`` after an async one, so at most
-    ``(K-d-2) // (d+1) + 1`` (sync) or ``(K-1-d) // d + 1`` (async) predictions cover it; ``K-1`` at
-    ``d = 0``. An ``mced`` above this never offloads.
+    ``sync``: the plan's clock stops while the robot waits, so on the plan's clock the calls are at least one
+    step apart, as without a delay: ``K-1`` (the delay costs waiting, not ensembling). ``async``: a chunk of
+    the call on the observation of ``s`` covers ``s+d .. s+K-1`` (it arrives at ``s+d``), the calls are at
+    least ``d`` steps apart (``d >= 1``) and the decision looks at ``T+d``, so at most ``(K-1-d) // d + 1``
+    predictions cover it; ``K-1`` at ``d = 0``. An ``mced`` above this never offloads.
 
     Examples:
-        >>> max_covering(50, 0, "sync"), max_covering(50, 8, "sync"), max_covering(50, 12, "sync")
-        (49, 5, 3)
-        >>> max_covering(50, 12, "async"), max_covering(10, 10, "async")
-        (4, 0)
+        >>> max_covering(50, 0, "sync"), max_covering(50, 12, "sync")
+        (49, 49)
+        >>> max_covering(50, 8, "async"), max_covering(50, 12, "async"), max_covering(10, 10, "async")
+        (6, 4, 0)
     """
     K, d = chunk_size, delay
-    if d == 0:
+    if d == 0 or execution == "sync":
         return K - 1
-    covering = (K - d - 2) // (d + 1) + 1 if execution == "sync" else (K - 1 - d) // d + 1
-    return max(covering, 0)
+    return max((K - 1 - d) // d + 1, 0)
 
 
 class DelayedStep(NamedTuple):
@@ -178,20 +190,24 @@ def plan_delayed_step(
     """
     n, K, A = x.shape
     device = x.device
-    uniform = bool((delay == delay[0]).all())
-    advance = int(delay[0]) if uniform else delay
-    joined = ensemble.add(ensemble.shift(buf, advance), x, drop=advance)
+    is_async = execution == "async"
+    if is_async:  # the plan moved on during the flight: the buffer advances, the chunk's past is dropped
+        uniform = bool((delay == delay[0]).all())
+        advance = int(delay[0]) if uniform else delay
+        joined = ensemble.add(ensemble.shift(buf, advance), x, drop=advance)
+    else:  # sync: the plan's clock stopped with the robot; the whole chunk joins where the call was made
+        joined = ensemble.add(buf, x)
     if outer is not None:
         joined = torch.where(outer.view(n, 1, 1), joined, buf)
-    is_async = execution == "async"
     if is_async:
         mandatory = delay.clamp_min(1)
         decide = (delay == 0).long()  # joined index of the first step after the mandatory ones
+        # extra steps the newest chunk still covers, leaving the next call's d in-flight steps in it
+        cap = (K - mandatory - delay).clamp_min(0)
     else:
         mandatory = delay + 1
         decide = torch.ones_like(delay)
-    # extra steps the newest chunk still covers (async: leaving the next call's d in-flight steps in it)
-    cap = (K - mandatory - delay if is_async else K - mandatory).clamp_min(0)
+        cap = torch.full_like(delay, K - 1)
     cor, count = ensemble.cor_at(joined, decide)
     if mode == "act_te":
         extra = torch.zeros_like(delay)
@@ -205,7 +221,9 @@ def plan_delayed_step(
     n_max = max(1, int(n_plan.max()))
 
     steps = torch.arange(n_max, device=device).expand(n, n_max)
-    index = steps - delay.unsqueeze(-1)  # the joined buffer's index of step T+i
+    # the joined buffer's index of step T+i: async, its plan step T+i; sync, the held steps i < d are
+    # outside the plan and step T+i runs plan step T+i-d
+    index = steps - delay.unsqueeze(-1)
     actions, covered = _pick(*ensemble.covered_mean(joined), index)
     in_flight = index < 0
     if is_async and bool(in_flight.any()):  # before the join: the chunks already in the buffer

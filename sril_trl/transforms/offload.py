@@ -158,7 +158,7 @@ class SRILOffload(Transform):
         mced (int, optional): minimum number of predictions covering ``T+1`` before offloading,
             ``1 <= mced <= K`` (at most ``K-1`` predictions can cover ``T+1``: ``mced = K`` never
             offloads). Default ``min(5, K-1)``; with a fixed ``delay`` capped at
-            :func:`~sril_trl.transforms.latency.max_covering` (e.g. 3 for ``K = 50``, ``delay=12`` sync), the
+            :func:`~sril_trl.transforms.latency.max_covering` (e.g. 4 for ``K = 50``, ``delay=12`` async), the
             most predictions that can then cover the step; a larger value warns that it never offloads.
         mcod (int, optional): maximum cognitive offloading duration (offloaded steps), ``>= 1``.
         action_std (sequence of float or Tensor, optional): ``sigma_j`` for the ``action_dim`` dims
@@ -179,12 +179,13 @@ class SRILOffload(Transform):
             Reward keys are summed (as ``FrameSkipTransform``); every other output is the last
             executed step's.
         delay (int or str): inference latency ``d`` in control steps: the chunk computed on the
-            observation of step ``T`` joins the ensemble at ``T+d`` (its predictions for earlier steps
-            dropped). An int >= 0, or ``"measured"``: per call and env ``d = ceil(compute / dt) - 1`` from
-            the policy's wall time at ``timing_key``. Default 0, the undelayed loop. Timeline:
-            :mod:`sril_trl.transforms.latency`.
+            observation of step ``T`` is delivered at ``T+d``. An int >= 0, or ``"measured"``: per call and
+            env ``d = ceil(compute / dt) - 1`` from the policy's wall time at ``timing_key``. Default 0,
+            the undelayed loop. Timeline: :mod:`sril_trl.transforms.latency`.
         execution (str): what the robot does during the ``d`` steps: ``"sync"`` holds the last command
-            (the loop blocks), ``"async"`` keeps executing the chunks it already has. Default ``"sync"``.
+            (the loop blocks; the plan waits with the robot and the chunk is executed from its first
+            prediction), ``"async"`` keeps executing the chunks it already has (the chunk's predictions
+            for the steps already run are dropped). Default ``"sync"``.
         dt (float): the control period (s) for ``delay="measured"``. Default 0.02.
         timing_key (NestedKey): the policy call's wall time (s), ``delay="measured"``. Default
             ``("timing", "policy_s")`` (written by the evaluation's ``TimedPolicy``).
@@ -266,8 +267,8 @@ class SRILOffload(Transform):
         self.cot = cot
         self.delay = check_delay(delay)
         self.execution = check_execution(execution)
-        # with a fixed delay fewer predictions can cover a step (the calls are further apart): the default
-        # asks for as many as can, up to 5, so that a delayed sril can still offload
+        # with a fixed async delay fewer predictions can cover a step (the calls are further apart on the plan's
+        # clock): the default asks for as many as can, up to 5, so that a delayed sril can still offload
         covering = K - 1 if self.delay == MEASURED else max_covering(K, self.delay, self.execution)
         if mced is None:
             mced = max(1, min(5, covering))
