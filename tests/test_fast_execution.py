@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import mujoco
@@ -12,7 +13,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from sril_trl.data import load_meta, record_demos
+from sril_trl.data import load_meta, record_demos, save_demos
 from sril_trl.data.accelerate import downsample_dataset, make_accelerator
 from sril_trl.data.synthetic import synthetic_dataset, synthetic_episode
 from sril_trl.envs import ServoGains, make_env, parse_gains
@@ -296,10 +297,53 @@ def test_bench_rows_by_acceleration_and_servos(tmp_path):
         ("act_te", "stock"), ("act_te", "high"), ("sril", "high")]
     with pytest.raises(ValueError, match=r"sril_gains must be some of BenchConfig.gains"):
         run_bench(BenchConfig(**{**cfg.__dict__, "gains": ["stock"], "sril_gains": ["high"]}))
-    with pytest.raises(ValueError, match=r"need demos re-simulated on them: pass --resimulate"):
-        run_bench(BenchConfig(**{**cfg.__dict__, "resimulate": False}))
     with pytest.raises(ValueError, match=r"BenchConfig.policy: .*'nhead'"):
         run_bench(BenchConfig(**{**cfg.__dict__, "policy": {"nhead": 2}}))
+
+
+def test_bench_rows_on_recorded_demos_run_one_checkpoint_on_every_servo_setting(tmp_path):
+    # no re-simulation: the accelerated demos keep their recorded (stock) observations; one checkpoint per
+    # seed, calibrated and evaluated on each servo setting, its rows labelled with what it was trained on
+    cfg = BenchConfig(name="rec", tasks=["transfer_cube"], train_seeds=[0], demos=3, episodes=1, steps=2,
+                      batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+                      variants=["act_te", "sril_act"], downsample=["stride2"], gains=["stock", "high"],
+                      calibrate=True, calibrate_episodes=1, calibrate_cots=[0.5],
+                      root=str(tmp_path / "results"), cache=str(tmp_path / "cache"))
+    summary = run_bench(cfg)
+    rows = [(r["variant"], r["gains"], r["train_data"], r["train_gains"]) for r in summary["rows"]]
+    assert rows == [("act_te", "stock", "raw", "stock"), ("act_te", "high", "raw", "stock"),
+                    ("sril_act", "stock", "recorded", "stock"), ("sril_act", "high", "recorded", "stock")]
+    assert [row_key(r) for r in summary["rows"]][2:] == [("sril_act", "stride2", "stock"),
+                                                         ("sril_act", "stride2 recorded", "high")]
+    runs = tmp_path / "cache" / "rec" / "runs" / "transfer_cube"
+    assert sorted(p.name for p in runs.iterdir()) == ["act_s0", "act_stride2_stock_s0"]
+    run = runs / "act_stride2_stock_s0"
+    assert sorted(p.name for p in run.glob("calibration*.json")) == ["calibration.json", "calibration_high.json"]
+    for name, gains in (("calibration.json", "stock"), ("calibration_high.json", "high")):
+        assert json.loads((run / name).read_text())["gains"] == ServoGains.resolve(gains).to_dict()
+    assert load_calibration(run, "transfer_cube", gains="high")["cot"] == summary["rows"][3]["offload"]["cot"]
+    evals = tmp_path / "results" / "rec" / "evals" / "transfer_cube"
+    assert sorted(p.name for p in evals.iterdir()) == ["act_te_high_s0.json", "act_te_s0.json",
+                                                       "sril_act_stride2_stock_on-high_s0.json",
+                                                       "sril_act_stride2_stock_s0.json"]
+    assert json.loads((evals / "sril_act_stride2_stock_on-high_s0.json").read_text())["gains"]["name"] == "high"
+    meta = json.loads((tmp_path / "cache" / "rec" / "data" / "transfer_cube_stride2_stock" / "meta.json").read_text())
+    assert meta["observations"] == {"source": "recorded", "servos": "stock"}
+    assert "| SRIL (ACT net) [stride2 recorded, high] |" in markdown_table(summary)
+    # read back from the evaluations alone (a fresh clone has no cache), the same rows
+    shutil.rmtree(tmp_path / "cache")
+    again = run_bench(cfg)
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in again["rows"]] == [
+        {k: v for k, v in r.items() if k != "wall_s"} for r in summary["rows"]]
+
+
+def test_resimulating_demos_without_object_state_is_refused_in_one_line(tmp_path):
+    data = synthetic_dataset([12, 9]).exclude(("observation", "env_state"))
+    save_demos(data, tmp_path / "plain", {"task": "transfer_cube", "obs": "state"})
+    with pytest.raises(ValueError, match=r"^cannot re-simulate .*plain: it has no object state "
+                                         r"\(observation.env_state\), which a replay starts from"):
+        downsample_dataset(tmp_path / "plain", tmp_path / "fast", make_accelerator("stride3"), resimulate=True)
+    assert not (tmp_path / "fast").exists()
 
 
 def test_bench_trains_an_act_network_on_the_accelerated_demos(tmp_path):

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from sril_trl.keys import ENV_STATE
 from sril_trl.transforms.downsample import EpisodeDownsample, StrideDownsample
 from sril_trl.transforms.entropy import EntropyDownsample
 from sril_trl.transforms.spam import SPAMDownsample
@@ -77,9 +78,13 @@ def downsample_dataset(
 
     ``resimulate``: replace each downsampled episode by the simulator's replay of its kept targets on the
     servos ``gains`` (default: the dataset's own), dropping those that no longer succeed
-    (:func:`sril_trl.data.resimulate.resimulate_demos`). The output's ``meta.json`` keeps the source's and
-    adds ``"downsample"`` (method, parameters, kept counts; ``"spam"`` too for SPAM, as before) and
-    ``"gains"`` (the servos its observations come from).
+    (:func:`sril_trl.data.resimulate.resimulate_demos`); that needs the demos' object state, which a real-robot
+    dataset lacks. Without it the output keeps the recorded observations of the kept steps (joint positions,
+    velocities and gripper forces as the source's servos measured them at the demonstrator's speed; only the
+    previous command and the velocity target follow the kept targets), which is what a policy trained on
+    real-robot recordings gets. The output's ``meta.json`` keeps the source's and adds ``"downsample"``
+    (method, parameters, kept counts; ``"spam"`` too for SPAM, as before), ``"gains"`` (the servos its
+    observations come from) and ``"observations"``: ``{"source": "recorded" | "resimulated", "servos": name}``.
     """
     if Path(out).resolve() == Path(data_dir).resolve():
         raise ValueError("the output dataset must differ from the source (--out equals --data)")
@@ -99,6 +104,12 @@ def _downsample(data_dir: Path, out: Path, method: EpisodeDownsample, *, plot, o
     data = load_demos(data_dir)[:]
     data = data.exclude("index")  # storage indices of a source buffer, meaningless in the output
     meta = dict(load_meta(data_dir))
+    if resimulate and data.get(ENV_STATE, None) is None:
+        raise ValueError(
+            f"cannot re-simulate {data_dir}: it has no object state ({'.'.join(ENV_STATE)}), which a replay "
+            "starts from (a real-robot or plain LeRobot dataset has none); train on its recorded observations "
+            "instead (leave out --resimulate)"
+        )
     method.fit(data)
     summary = method.summary(data)
     for ep in summary["episodes"]:
@@ -129,6 +140,11 @@ def _downsample(data_dir: Path, out: Path, method: EpisodeDownsample, *, plot, o
         record["resimulated"] = report
         logger.info("resimulated: %d / %d downsampled episodes still succeed", report["kept"], report["episodes"])
     meta["gains"] = gains.to_dict()
+    # where the observations come from: the source's recording (kept as recorded), or a replay on ``gains``
+    meta["observations"] = (
+        {"source": "resimulated", "servos": gains.name} if resimulate
+        else dict(meta.get("observations") or {"source": "recorded", "servos": source_gains.name})
+    )
     save_demos(downsampled, out, meta, overwrite=overwrite)
     logger.info("wrote %s", out)
     if plot is not None and summary["episodes"] and isinstance(method, SPAMDownsample):

@@ -145,6 +145,10 @@ def _sril_tag(method: str, gains: ServoGains) -> str:
     return "" if method == "spam" and gains.is_stock else f"{method}_{_tag(gains.name)}"
 
 
+#: the servos the bench records its raw demos on (the baselines' and the recorded SRIL rows' training data)
+RECORDED_GAINS = ServoGains.resolve("stock")
+
+
 def _raw_dataset(cfg: BenchConfig, task: str) -> Path:
     """The raw demos of ``task`` (stock servos; recorded once, then reused)."""
     from sril_trl.data import record_demos
@@ -168,6 +172,15 @@ def _accelerated_dataset(cfg: BenchConfig, task: str, raw: Path, method: str, ga
         plot = cfg.out / f"spam_{task}.png" if method == "spam" and gains.is_stock else None
         downsample_dataset(raw, out, accel, plot=plot, resimulate=cfg.resimulate, gains=gains, overwrite=True)
     return out
+
+
+def _sril_servos(cfg: BenchConfig, sril_gains: list[ServoGains]) -> list[tuple[ServoGains, ServoGains]]:
+    """(servos of the training observations, servos run on) of the SRIL rows: re-simulated demos are trained
+    and run on each setting; recorded demos keep the raw demos' (stock) observations, one checkpoint run on
+    every setting."""
+    if cfg.resimulate:
+        return [(g, g) for g in sril_gains]
+    return [(RECORDED_GAINS, g) for g in sril_gains]
 
 
 def _checkpoint_tag(preset: str, method: str, gains: ServoGains) -> str:
@@ -195,7 +208,7 @@ def _pretrain(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[Se
             for method in cfg.downsample if accelerated else ():
                 if (method == "entropy") != entropy:
                     continue
-                for gains in sril_gains:
+                for gains in dict.fromkeys(data for data, _ in _sril_servos(cfg, sril_gains)):
                     data = _accelerated_dataset(cfg, task, raw, method, gains,
                                                 checkpoint_dir(cfg, proxy) if entropy else None)
                     jobs += [CheckpointJob(task, p, s, data, _checkpoint_tag(p, method, gains))
@@ -246,8 +259,6 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
         raise ValueError("BenchConfig.gains: give at least one servo setting (e.g. stock)")
     if any(g not in gains for g in sril_gains):
         raise ValueError("BenchConfig.sril_gains must be some of BenchConfig.gains (the baselines run on each)")
-    if any(not g.is_stock for g in sril_gains) and not cfg.resimulate and any(v in ACCELERATED for v in cfg.variants):
-        raise ValueError("SRIL rows on non-stock servos need demos re-simulated on them: pass --resimulate")
     for method in cfg.downsample:
         if method != "entropy":
             make_accelerator(method, spam=cfg.spam)
@@ -311,51 +322,59 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                 for gains in all_gains:
                     report = _evaluate_row(cfg, task, variant, seed, runs[preset], gains,
                                            _result_file(cfg, task, variant, seed, "none", gains))
-                    rows.append(_row(task, variant, seed, "none", gains, report))
+                    rows.append(_row(task, variant, seed, "none", gains, report, RECORDED_GAINS))
             for method in cfg.downsample if srils else ():
                 proxy = None
                 if method == "entropy":  # DemoSpeedup's proxy: a policy trained on the raw demos
                     proxy = train_checkpoint(cfg, CheckpointJob(task, "act", cfg.train_seeds[0], raw))
-                for gains in sril_gains:
-                    data = _accelerated_dataset(cfg, task, raw, method, gains, proxy)
-                    tag = _sril_tag(method, gains)
+                for data_gains, gains in _sril_servos(cfg, sril_gains):
+                    data = _accelerated_dataset(cfg, task, raw, method, data_gains, proxy)
                     accelerated = {}  # preset -> its checkpoint on these demos
                     for variant in srils:
                         preset = ROWS[variant][0]
                         if preset not in accelerated:
-                            accelerated[preset] = train_checkpoint(
-                                cfg, CheckpointJob(task, preset, seed, data, _checkpoint_tag(preset, method, gains)))
+                            accelerated[preset] = train_checkpoint(cfg, CheckpointJob(
+                                task, preset, seed, data, _checkpoint_tag(preset, method, data_gains)))
                             if cfg.calibrate and any(ROWS[v] == (preset, "sril") for v in srils):
                                 _calibrate(cfg, task, accelerated[preset], gains)
                         report = _evaluate_row(cfg, task, variant, seed, accelerated[preset], gains,
-                                               _result_file(cfg, task, variant, seed, method, gains))
-                        rows.append(_row(task, variant, seed, method, gains, report))
+                                               _result_file(cfg, task, variant, seed, method, gains, data_gains))
+                        rows.append(_row(task, variant, seed, method, gains, report, data_gains, cfg.resimulate))
     summary = run_summary(command, cfg, rows)
     write_reports(summary, cfg.out)
     return summary
 
 
-def _result_file(cfg: BenchConfig, task: str, variant: str, seed: int, method: str, gains: ServoGains) -> Path:
-    """The evaluation JSON of one row (``method`` "none": a baseline on the raw demos)."""
+def _result_file(cfg: BenchConfig, task: str, variant: str, seed: int, method: str, gains: ServoGains,
+                 data_gains: ServoGains | None = None) -> Path:
+    """The evaluation JSON of one row (``method`` "none": a baseline on the raw demos); ``data_gains``: the
+    servos of the training observations when they differ from ``gains`` (recorded demos run on other servos:
+    ``..._stock_on-high_s0.json``)."""
     if method == "none":
         tag = "" if gains.is_stock else f"_{_tag(gains.name)}"
         return cfg.out / "evals" / task / f"{variant}{tag}_s{seed}.json"
-    tag = _sril_tag(method, gains)
+    data_gains = gains if data_gains is None else data_gains
+    tag = _sril_tag(method, data_gains)
+    if data_gains != gains:
+        tag = f"{tag or method}_on-{_tag(gains.name)}"
     return cfg.out / "evals" / task / (f"{variant}_{tag}_s{seed}.json" if tag else f"{variant}_s{seed}.json")
 
 
 def _planned_rows(cfg: BenchConfig, task: str, all_gains: list[ServoGains], sril_gains: list[ServoGains]):
-    """(variant, seed, downsample, gains) of every row of ``task``, in the order the bench runs them."""
+    """(variant, seed, downsample, gains, training data's servos) of every row of ``task``, in the order the
+    bench runs them."""
     baselines = [v for v in cfg.variants if v not in ACCELERATED]
     srils = [v for v in cfg.variants if v in ACCELERATED]
     for seed in cfg.train_seeds:
-        yield from ((v, seed, "none", g) for v in baselines for g in all_gains)
-        yield from ((v, seed, m, g) for m in (cfg.downsample if srils else ()) for g in sril_gains for v in srils)
+        yield from ((v, seed, "none", g, RECORDED_GAINS) for v in baselines for g in all_gains)
+        yield from ((v, seed, m, g, data) for m in (cfg.downsample if srils else ())
+                    for data, g in _sril_servos(cfg, sril_gains) for v in srils)
 
 
 def _task_evaluated(cfg: BenchConfig, task: str, all_gains, sril_gains) -> bool:
     """Whether every row of ``task`` has its evaluation JSON (then nothing is recorded or trained for it)."""
-    return all(_result_file(cfg, task, *row).exists() for row in _planned_rows(cfg, task, all_gains, sril_gains))
+    return all(_result_file(cfg, task, *row).exists()
+               for row in _planned_rows(cfg, task, all_gains, sril_gains))
 
 
 def _finished_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[dict] | None:
@@ -364,7 +383,7 @@ def _finished_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[d
     if not _task_evaluated(cfg, task, all_gains, sril_gains):
         return None
     logger.info("%s: every evaluation is in %s; nothing to train", task, cfg.out / "evals" / task)
-    return [_row(task, *row, json.loads(_result_file(cfg, task, *row).read_text()))
+    return [_row(task, *row[:4], json.loads(_result_file(cfg, task, *row).read_text()), row[4], cfg.resimulate)
             for row in _planned_rows(cfg, task, all_gains, sril_gains)]
 
 
@@ -378,9 +397,13 @@ def run_summary(command: str, cfg, rows: list[dict]) -> dict:
     }
 
 
-def _row(task, variant, seed, downsample, gains, report) -> dict:
+def _row(task, variant, seed, downsample, gains, report, data_gains: ServoGains, resimulated: bool = False) -> dict:
+    """A summary row; ``train_data`` says what the checkpoint was trained on ("raw": the raw demos; "recorded":
+    accelerated demos with their recorded observations; "resimulated": accelerated demos replayed on
+    ``train_gains``), ``train_gains`` the servos those observations come from, ``gains`` the servos run on."""
+    data = "raw" if downsample == "none" else "resimulated" if resimulated else "recorded"
     row = {"task": task, "variant": variant, "train_seed": seed, "downsample": downsample, "gains": gains.name,
-           "offload": report["offload"], **report["summary"]}
+           "train_data": data, "train_gains": data_gains.name, "offload": report["offload"], **report["summary"]}
     logger.info("%s %s [%s, %s] seed %d: success %.0f%%, steps %s, calls %s", task, variant, downsample,
                 gains.name, seed, 100 * row["success_rate"], _num(row["steps_mean"], "{:.1f}"),
                 _num(row["policy_calls_mean"], "{:.1f}"))
@@ -388,9 +411,23 @@ def _row(task, variant, seed, downsample, gains, report) -> dict:
 
 
 def row_key(row: dict) -> tuple[str, str, str]:
-    """(variant, downsample, gains) of a summary row (older summaries: SPAM / stock)."""
+    """(variant, downsample, gains) of a summary row (older summaries: SPAM / stock). A checkpoint trained on
+    recorded accelerated demos and run on other servos than recorded them is ``"<method> recorded"``, so that
+    it is told apart from one trained on demos re-simulated on the servos it runs on.
+
+    Examples:
+        >>> row_key({"variant": "sril_act", "downsample": "stride3", "gains": "high", "train_data": "recorded",
+        ...          "train_gains": "stock"})
+        ('sril_act', 'stride3 recorded', 'high')
+        >>> row_key({"variant": "sril_act", "downsample": "stride3", "gains": "high", "train_data": "resimulated",
+        ...          "train_gains": "high"})
+        ('sril_act', 'stride3', 'high')
+    """
     default = "spam" if ROWS.get(row["variant"], ("sril",))[0] == "sril" else "none"
-    return row["variant"], row.get("downsample", default), row.get("gains", "stock")
+    downsample, gains = row.get("downsample", default), row.get("gains", "stock")
+    if row.get("train_data") == "recorded" and row.get("train_gains", gains) != gains:
+        downsample = f"{downsample} recorded"
+    return row["variant"], downsample, gains
 
 
 def row_name(key: tuple[str, str, str], keys: Sequence[tuple[str, str, str]] = ()) -> str:

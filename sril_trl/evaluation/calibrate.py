@@ -7,8 +7,9 @@ offloads (COR <= 1), so it is always admissible and a choice always exists. Vali
 :data:`VALIDATION_SEED` (200000), apart from the reported evaluation seeds (100000..), so no reported
 figure is tuned on its own episodes.
 
-The result is written to ``RUN/calibration.json``; :func:`load_calibration` reads it back for the same
-task and servos, and ``sril eval`` / ``sril bench`` use it for the ``sril`` variant unless told otherwise.
+The result is written to ``RUN/calibration.json`` (``RUN/calibration_<servos>.json`` for a second servo setting,
+:func:`calibration_path`); :func:`load_calibration` reads it back for the same task and servos, and ``sril eval``
+/ ``sril bench`` use it for the ``sril`` variant unless told otherwise.
 
 Examples:
     >>> from sril_trl.evaluation.calibrate import choose
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from pathlib import Path
 from typing import Sequence
@@ -30,8 +32,8 @@ from typing import Sequence
 from sril_trl.data.demos import atomic_write_json
 from sril_trl.evaluation.rollout import evaluate, policy_gains
 
-__all__ = ["VALIDATION_SEED", "DEFAULT_COTS", "CALIBRATION_FILE", "choose", "calibrate", "load_calibration",
-           "with_calibration"]
+__all__ = ["VALIDATION_SEED", "DEFAULT_COTS", "CALIBRATION_FILE", "choose", "calibrate", "calibration_path",
+           "load_calibration", "with_calibration"]
 
 logger = logging.getLogger(__name__)
 
@@ -101,8 +103,27 @@ def calibrate(
         "wall_s": time.perf_counter() - start,
     }
     if run is not None:
-        atomic_write_json(result, Path(run) / CALIBRATION_FILE)
+        atomic_write_json(result, calibration_path(run, gains))
     return result
+
+
+def calibration_path(run: str | Path, gains=None) -> Path:
+    """Where the calibration of ``run`` for the servos ``gains`` (default stock) lives: ``RUN/calibration.json``
+    unless that file holds another servo setting's (a checkpoint run on several servos, e.g. one trained on
+    recorded demos), then ``RUN/calibration_<servos>.json``."""
+    from sril_trl.envs import ServoGains
+
+    path = Path(run)
+    folder = path if path.is_dir() or not path.suffix else path.parent
+    main = folder / CALIBRATION_FILE
+    gains = ServoGains.resolve(gains)
+    if main.exists():
+        try:
+            if json.loads(main.read_text()).get("gains") != gains.to_dict():
+                return folder / f"calibration_{re.sub(r'[^A-Za-z0-9.]+', '-', gains.name)}.json"
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{main}: not valid JSON ({err})") from None
+    return main
 
 
 def _calls(report: dict) -> float:
@@ -113,8 +134,7 @@ def _calls(report: dict) -> float:
 def load_calibration(run: str | Path, task: str, gains=None) -> dict | None:
     """``{"cot", "mcod"}`` from ``RUN/calibration.json`` when it was made for ``task`` and these servos
     (default stock), else ``None``."""
-    path = Path(run)
-    path = (path if path.is_dir() else path.parent) / CALIBRATION_FILE
+    path = calibration_path(run, gains)
     if not path.exists():
         return None
     try:
