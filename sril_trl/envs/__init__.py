@@ -31,6 +31,7 @@ def make_env(
     terminate_on_success: bool = True,
     strict_success: bool = False,
     gains="stock",
+    published_stages: bool = False,
 ) -> AlohaEnv:
     """A TorchRL env of ``task`` (see :class:`AlohaEnv` for the arguments)."""
     return AlohaEnv(
@@ -44,6 +45,7 @@ def make_env(
         terminate_on_success=terminate_on_success,
         strict_success=strict_success,
         gains=gains,
+        published_stages=published_stages,
     )
 
 

@@ -84,6 +84,11 @@ class AlohaEnv(EnvBase):
         terminate_on_success: end the episode when stage 4 is reached (else run to the time limit).
         strict_success: tasks that support it use their stricter success rule (transfer_cube: the
             right gripper must have let go).
+        published_stages: use the tasks' stage rules alone, as published (ACT's contact rules for the
+            two ACT tasks). Default (False): a stage counts only once every object has rested on its
+            support since the reset (:meth:`~sril_trl.envs.tasks.Task.episode_stage`; the objects spawn
+            a little over the table and land within a few steps), so a finger on a cube still falling
+            from its spawn height is no transfer. In normal episodes both give the same stages.
 
     Input ``"skip_render"`` (bool [1], optional): the caller will not read this step's images; the env
     does not render and repeats the last frame. Output ``"rendered"`` says whether it rendered.
@@ -105,6 +110,7 @@ class AlohaEnv(EnvBase):
         terminate_on_success: bool = True,
         strict_success: bool = False,
         gains: str | dict | ServoGains = "stock",
+        published_stages: bool = False,
     ):
         super().__init__(batch_size=torch.Size([]))
         self.task = get_task(task) if isinstance(task, str) else task
@@ -130,6 +136,7 @@ class AlohaEnv(EnvBase):
         self.max_steps = int(max_steps or self.task.max_steps)
         self.terminate_on_success = terminate_on_success
         self.strict_success = strict_success
+        self.published_stages = bool(published_stages)
 
         self.physics = compile_physics(self.task.build_spec("ee" if control == "ee" else "joint"))
         model = self.physics.model
@@ -275,9 +282,10 @@ class AlohaEnv(EnvBase):
 
     def _stage(self) -> int:
         contacts = ContactSet(self.physics)
-        if self.strict_success and self.task.name == "transfer_cube":
-            return self.task.stage(self._bound, contacts, self.physics, strict=True)
-        return self.task.stage(self._bound, contacts, self.physics)
+        kwargs = {"strict": True} if self.strict_success and self.task.name == "transfer_cube" else {}
+        return self.task.episode_stage(
+            self._bound, contacts, self.physics, published=self.published_stages, **kwargs
+        )
 
     # -- reset / step ----------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -303,6 +311,7 @@ class AlohaEnv(EnvBase):
                 data.mocap_pos[1], data.mocap_quat[1] = INIT_MOCAP_RIGHT[:3], INIT_MOCAP_RIGHT[3:]
                 data.ctrl[:] = [GRIPPER_CLOSE, -GRIPPER_CLOSE] * 2
         self._step_count = 0
+        self._bound.start_episode(self.physics)  # the rest guard's per-episode state (Task.episode_stage)
         qpos, _ = self._robot_state()
         self._last_action = qpos.copy()
         self._frames = {}

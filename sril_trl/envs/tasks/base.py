@@ -30,9 +30,12 @@ __all__ = [
     "quat_mul",
     "axis_angle_quat",
     "MAX_STAGE",
+    "REST_GAP",
 ]
 
 MAX_STAGE = 4
+#: an object starts "at rest on its support" if it is at most this far (m) from it at the reset
+REST_GAP = 0.001
 
 TASKS: dict[str, "Task"] = {}
 
@@ -153,8 +156,31 @@ class Task:
 
     # -- reward ------------------------------------------------------------------------------------
     def stage(self, bound: "BoundTask", contacts: ContactSet, physics) -> int:
-        """Stage 0..4 reached at this instant (4 = success)."""
+        """Stage 0..4 reached at this instant (4 = success): the task's rule as published, from this
+        instant's contacts and poses alone (:meth:`episode_stage` adds the rest guard)."""
         raise NotImplementedError
+
+    def support_geoms(self) -> tuple[tuple[str, ...], ...]:
+        """Per object (``object_joints`` order), the geoms it rests on at the start of an episode: the
+        object is *at rest on its support* (armed) once one of its geoms has touched one of these.
+        Default: the table, for every object."""
+        return (("table",),) * len(self.object_joints)
+
+    def episode_stage(
+        self, bound: "BoundTask", contacts: ContactSet, physics, *, published: bool = False, **kwargs
+    ) -> int:
+        """The stage of this step of an episode: :meth:`stage`, counted only once every object has
+        rested on its support since the reset (:meth:`BoundTask.start_episode`); 0 before.
+
+        The objects spawn a little over their support and land within a few control steps, before a
+        gripper can reach them; a rule that reads "off the table" would otherwise take a finger on a
+        cube still falling from its spawn height for a lift or a transfer. ``published=True``: the
+        published rule alone (:meth:`stage`). ``kwargs`` go to :meth:`stage` (``strict``).
+        """
+        stage = self.stage(bound, contacts, physics, **kwargs)
+        if published or bound.note_rest(contacts):
+            return stage
+        return 0
 
     def column_rates(self, max_stages: Sequence[int]) -> dict[str, float]:
         """Fraction of episodes whose max stage reached each column's threshold."""
@@ -172,7 +198,8 @@ class Task:
 
 
 class BoundTask:
-    """A task bound to one compiled model: geom-id groups and object qpos addresses."""
+    """A task bound to one compiled model: geom-id groups, object qpos addresses, and the per-episode
+    state of the rest guard (which objects have rested on their support; one bound task per env)."""
 
     def __init__(self, task: Task, physics):
         self.task = task
@@ -185,6 +212,48 @@ class BoundTask:
             adr.extend(range(start, start + 7))
         self.object_qpos_adr = np.asarray(adr, dtype=np.int64)
         self._geom_cache: dict[tuple[str, ...], np.ndarray] = {}
+        #: per object, the geoms of its body and of what it rests on (:meth:`Task.support_geoms`)
+        self.object_geoms = [
+            np.flatnonzero(model.geom_bodyid == model.jnt_bodyid[model.name2id(j, "joint")]).astype(np.int64)
+            for j in task.object_joints
+        ]
+        supports = task.support_geoms()
+        if len(supports) != len(task.object_joints):
+            raise ValueError(
+                f"task {task.name}: support_geoms() gives {len(supports)} entries for "
+                f"{len(task.object_joints)} objects"
+            )
+        self.support = [self.geoms(*names) for names in supports]
+        #: per object, whether it has rested on its support in this episode (all True until the first
+        #: :meth:`start_episode`, so stage rules checked outside an episode are the published ones)
+        self.armed = np.ones(len(task.object_joints), dtype=bool)
+        self._all_armed = True
+
+    # -- per-episode state of the rest guard (Task.episode_stage) ----------------------------------------
+    def start_episode(self, physics=None) -> None:
+        """Start an episode's rest guard (call at every reset, after the objects are placed, before the
+        first stage): an object is armed from step 0 if it starts on its support (one of its geoms within
+        :data:`REST_GAP` of a support geom, with ``physics`` given), else once it touches it."""
+        self.armed[:] = False
+        if physics is not None:
+            model, data = physics.model.ptr, physics.data.ptr
+            for i, (geoms, support) in enumerate(zip(self.object_geoms, self.support)):
+                self.armed[i] = any(
+                    mujoco.mj_geomDistance(model, data, g, s, 2 * REST_GAP, None) <= REST_GAP
+                    for g in geoms.tolist()
+                    for s in support.tolist()
+                )
+        self._all_armed = bool(self.armed.all())
+
+    def note_rest(self, contacts: ContactSet) -> bool:
+        """Arm the objects touching their support in ``contacts``; True once every object is armed."""
+        if self._all_armed:
+            return True
+        for i in np.flatnonzero(~self.armed).tolist():
+            if contacts.touching(self.object_geoms[i], self.support[i]):
+                self.armed[i] = True
+        self._all_armed = bool(self.armed.all())
+        return self._all_armed
 
     def geoms(self, *names: str) -> np.ndarray:
         """Geom ids of the named geoms (cached: stage functions run every step)."""

@@ -158,6 +158,11 @@ class ConveyorHandover(PropTask):
         return (self.stop_x - state[0]) / state[14] / DT
 
     # -- reward --------------------------------------------------------------------------------------
+    def support_geoms(self):
+        # the part rides the rollers (or lies on the frame, in the chute, on the table); the box stands
+        # on the table
+        return ((*self.belt.roller_names, "conveyor_frame", *self.belt.chute_names, "table"), ("table",))
+
     def stage(self, bound: ConveyorBound, contacts: ContactSet, physics) -> int:
         part, box, table = bound.geoms("red_cube"), bound.geoms(*BOX_GEOMS), bound.geoms("table")
         data = physics.data

@@ -75,6 +75,10 @@ class BimanualExtraction(PropTask):
         peg[2] = PEG_IN_SOCKET_Z
         return np.concatenate([peg, socket])
 
+    def support_geoms(self):
+        # the peg starts lying in the socket (its outer end on the table), the socket on the table
+        return (("table", *SOCKET_GEOMS, "pin"), ("table",))
+
     def peg_out(self, bound: PropBound, physics) -> bool:
         """The peg's centre is clear of the socket's tube (pose test only)."""
         data = physics.data

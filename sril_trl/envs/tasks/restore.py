@@ -58,6 +58,10 @@ class _RestoreTask(PropTask):
         add_cube(spec, "red_cube", rgba=(1, 0, 0, 1))
         add_open_box(spec, "blue_box", self.box)
 
+    def support_geoms(self):
+        # the cube rests on the table (or, placed by hand, in the box), the box on the table
+        return (("table", *BOX_GEOMS), ("table",))
+
     def cube_in_box(self, bound: PropBound, contacts: ContactSet, physics) -> bool:
         """The cube lies in the box's interior (pose test) and rests on it (touches it, not the table)."""
         data = physics.data

@@ -61,6 +61,10 @@ class BimanualStack(PropTask):
         blue = uniform_pose(rng, (-0.2, -0.1), (0.4, 0.6), CUBE_HALF)
         return np.concatenate([red, blue])
 
+    def support_geoms(self):
+        # each cube rests on the table (or, placed by hand, on the other cube)
+        return (("table", "blue_cube"), ("table", "red_cube"))
+
     def stage(self, bound: PropBound, contacts: ContactSet, physics) -> int:
         red, blue, table = bound.geoms("red_cube"), bound.geoms("blue_cube"), bound.geoms("table")
         xpos = physics.data.xpos
