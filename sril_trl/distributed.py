@@ -9,6 +9,9 @@ unchanged in one process.
   ``MASTER_PORT``) describes: backend gloo on CPU, nccl on CUDA (one GPU per local rank). A rendezvous that
   does not complete within ``SRIL_RENDEZVOUS_TIMEOUT`` seconds (default 300) is a :class:`DistributedError`.
 - Starting N local ranks (``sril train --nproc``, ``evaluate(..., workers=N)``) is :mod:`sril_trl.launcher`'s.
+  The ranks it starts leave a report in its folder (:func:`save_rank_report`: their pid, and the error that
+  stopped them with the peers that had died by then), from which it names the rank that failed first and how
+  (``rank 1 of 2 was killed by SIGKILL``) rather than the ranks that lost it.
 
 Examples:
     >>> from sril_trl import distributed
@@ -28,7 +31,10 @@ import hashlib
 import logging
 import os
 import pickle
+import signal
+import time
 from datetime import timedelta
+from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import torch
@@ -39,7 +45,8 @@ from sril_trl.errors import DistributedError
 __all__ = ["DistributedError", "is_initialized", "world_size", "rank", "local_rank", "is_main", "env_world_size",
            "process_group", "backend_for", "rank_device", "rank_seed", "shard", "gather_to_main", "all_gather",
            "broadcast_from_main", "run_on_main", "all_reduce_mean", "barrier", "fingerprint", "check_replicas",
-           "DataParallelLoss", "picklable_error"]
+           "DataParallelLoss", "picklable_error", "describe_exit", "write_rank_pid", "save_rank_report",
+           "read_rank_reports", "LAUNCH_DIR_ENV"]
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +54,12 @@ RENDEZVOUS_TIMEOUT_ENV = "SRIL_RENDEZVOUS_TIMEOUT"
 DEFAULT_RENDEZVOUS_TIMEOUT_S = 300.0
 #: how long a collective may wait for the other ranks (a rank that died is noticed by torchrun's agent first)
 COLLECTIVE_TIMEOUT = timedelta(minutes=30)
+#: set by :func:`sril_trl.launcher.launch_command` for the ranks it starts: the folder of their reports
+LAUNCH_DIR_ENV = "SRIL_LAUNCH_DIR"
+#: exit code of a launched rank that stopped because another rank died (the launcher reports that one)
+LOST_PEER_EXIT = 3
+#: how long a failing rank waits to see whether a peer died (its error would then be a consequence)
+PEER_EXIT_WAIT_S = 1.0
 
 
 # -- where this process stands ------------------------------------------------------------------------
@@ -147,15 +160,131 @@ def _init_from_env(device) -> None:
 def process_group(device="cpu") -> Iterator[bool]:
     """Join the ``torchrun`` job of the environment for the duration of the block (yields True), backend
     :func:`backend_for` ``device``; a no-op (yields False) without one, with ``WORLD_SIZE=1`` (so a 1-process
-    ``torchrun`` is a plain run) or when a process group exists already."""
+    ``torchrun`` is a plain run) or when a process group exists already.
+
+    In a rank started by :func:`sril_trl.launcher.launch_command` (``SRIL_LAUNCH_DIR`` set), the rank's report
+    is saved for the launcher (:func:`save_rank_report`); an error that only says another rank died (a peer's
+    connection lost) ends the rank quietly (exit code 3): the launcher names the rank that died and how.
+    """
     if is_initialized() or env_world_size() <= 1:
         yield False
         return
     _init_from_env(device)
+    launch_dir = os.environ.get(LAUNCH_DIR_ENV)
     try:
+        if launch_dir:
+            write_rank_pid(launch_dir)
         yield True
+    except BaseException as err:
+        if launch_dir and isinstance(err, Exception):
+            report = save_rank_report(launch_dir, err)
+            if report is not None and report["lost"]:
+                logger.debug("rank %d stops: %s: %s", rank(), type(err).__name__, err)
+                raise SystemExit(LOST_PEER_EXIT) from None
+        raise
     finally:
         dist.destroy_process_group()
+
+
+# -- reports of launched ranks (sril_trl.launcher) -------------------------------------------------------
+
+
+def describe_exit(exitcode: int) -> str:
+    """How a process ended, from its exit code (negative: the signal that killed it).
+
+    Examples:
+        >>> describe_exit(-9), describe_exit(3)
+        ('was killed by SIGKILL', 'exited with code 3')
+    """
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = f"signal {-exitcode}"
+        return f"was killed by {name}"
+    return f"exited with code {exitcode}"
+
+
+def _env_rank() -> int:
+    return int(os.environ.get("RANK", "0") or 0)
+
+
+def write_rank_pid(folder: str | os.PathLike) -> None:
+    """Record this rank's pid in ``folder`` (``rankR.pid``), for the ranks that look for dead peers."""
+    with contextlib.suppress(OSError):
+        Path(folder, f"rank{_env_rank()}.pid").write_text(str(os.getpid()))
+
+
+def _process_exit(pid: int) -> tuple[bool, int | None]:
+    """(has process ``pid`` ended, its exit code if known: negative for a signal). A process that ended but
+    was not reaped yet (a zombie) tells its exit status in ``/proc/PID/stat`` (Linux); one that is gone, nothing."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return True, None
+    except OSError:
+        return False, None
+    fields = text.rsplit(")", 1)[-1].split()
+    if not fields or fields[0] not in ("Z", "X", "x"):
+        return False, None
+    if len(fields) > 49 and fields[49].lstrip("-").isdigit():
+        status = int(fields[49])
+        return True, -(status & 0x7F) if status & 0x7F else status >> 8
+    return True, None
+
+
+def _dead_peers(folder: Path, wait: float) -> dict[int, int | None]:
+    """``{rank: exit code or None}`` of the other ranks of ``folder`` that have ended, waiting up to ``wait``
+    seconds for one to (a peer's lost connection is seen a moment before its process has ended)."""
+    me = _env_rank()
+    pids = {}
+    for marker in folder.glob("rank*.pid"):
+        with contextlib.suppress(ValueError, OSError):
+            r = int(marker.name[4:-4])
+            if r != me:
+                pids[r] = int(marker.read_text())
+    deadline = time.monotonic() + wait
+    while True:
+        dead = {}
+        for r, pid in sorted(pids.items()):
+            ended, code = _process_exit(pid)
+            if ended:
+                dead[r] = code
+        if dead or time.monotonic() >= deadline or not pids:
+            return dead
+        time.sleep(0.02)
+
+
+def _may_be_a_lost_peer(err: BaseException) -> bool:
+    """Errors a collective raises when a peer is gone (gloo/nccl: RuntimeError or DistError), not UserErrors."""
+    from sril_trl.errors import UserError
+
+    return isinstance(err, (RuntimeError, ConnectionError, dist.DistError)) and not isinstance(err, UserError)
+
+
+def save_rank_report(folder: str | os.PathLike, err: BaseException) -> dict | None:
+    """Save, in ``folder`` (``rankR.pkl``), the error that stops this rank: ``{"time", "error", "lost"}``, where
+    ``lost`` maps the peers that had already ended (a communication error then only says that they did) to
+    their exit codes (None: unknown). Returns the report (None if it could not be written)."""
+    folder = Path(folder)
+    lost = _dead_peers(folder, PEER_EXIT_WAIT_S) if _may_be_a_lost_peer(err) else {}
+    report = {"time": time.time(), "error": picklable_error(err), "lost": lost}
+    try:
+        (folder / f"rank{_env_rank()}.pkl").write_bytes(pickle.dumps(report))
+    except Exception:  # noqa: BLE001 - the report is a courtesy: the rank fails anyway
+        return None
+    return report
+
+
+def read_rank_reports(folder: str | os.PathLike) -> dict[int, dict]:
+    """``{rank: report}`` of the ranks that saved one in ``folder`` (:func:`save_rank_report`)."""
+    reports = {}
+    for path in Path(folder).glob("rank*.pkl"):
+        with contextlib.suppress(Exception):
+            report = pickle.loads(path.read_bytes())
+            if isinstance(report, dict):
+                reports[int(path.name[4:-4])] = report
+    return reports
 
 
 # -- seeds, shards and collectives ---------------------------------------------------------------------

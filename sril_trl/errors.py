@@ -13,7 +13,7 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["UserError", "DataIntegrityError", "LockedError", "NonFiniteError", "DistributedError"]
+__all__ = ["UserError", "DataIntegrityError", "LockedError", "NonFiniteError", "DistributedError", "WriteError"]
 
 
 class UserError(Exception):
@@ -35,3 +35,8 @@ class NonFiniteError(UserError, ValueError):
 class DistributedError(UserError, RuntimeError):
     """A multi-process run cannot start or went wrong: too many processes for this machine, a failed
     rendezvous, a rank that failed or replicas whose weights differ."""
+
+
+class WriteError(UserError, OSError):
+    """An output could not be written (no space left on the device, a quota, a read-only file system); the
+    message names the path, and the partial files were removed."""

@@ -5,6 +5,11 @@ rank 0's result; the exception of the rank that failed first is re-raised in the
 :func:`launch_command` runs ``python -m sril_trl ARGV`` on N local ranks (``sril train --nproc N``). Both refuse
 more ranks than the machine runs side by side (:func:`check_local_processes`).
 
+A rank that dies without an error (killed by a signal: ``kill -9``, the OOM killer) is named, with how it ended,
+as :class:`RankDiedError` (``rank 1 of 2 was killed by SIGKILL; the other ranks were stopped``), not the ranks
+that then lost their connection to it: each rank leaves a report in the launch's folder (its pid, and the
+error that stopped it with the peers that had died by then, :func:`~sril_trl.distributed.save_rank_report`).
+
 Examples:
     >>> from sril_trl import distributed, launcher
     >>> launcher.launch(distributed.world_size, nproc=2, start_method="fork")
@@ -19,22 +24,36 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import pickle
+import signal
 import sys
 import tempfile
-import time
 import uuid
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
 import torch
 
-from sril_trl.distributed import picklable_error, process_group
+from sril_trl import distributed
+from sril_trl.distributed import describe_exit, process_group
 from sril_trl.errors import DistributedError
 
-__all__ = ["available_processes", "check_local_processes", "launch", "launch_command"]
+__all__ = ["available_processes", "check_local_processes", "launch", "launch_command", "RankDiedError"]
 
 logger = logging.getLogger(__name__)
+
+
+class RankDiedError(DistributedError):
+    """A launched rank ended without an error message (killed by a signal, or an exit code), the first to fail:
+    ``rank`` of ``nproc``, ``how`` it ended (``"was killed by SIGKILL"``; :func:`~sril_trl.distributed.describe_exit`)."""
+
+    def __init__(self, rank: int, nproc: int, how: str, pid: int | None = None) -> None:
+        self.rank, self.nproc, self.how, self.pid = rank, nproc, how, pid
+        who = f"rank {rank} of {nproc}" + (f" (pid {pid})" if pid else "")
+        super().__init__(f"{who} {how}; the other ranks were stopped")
+
+    def __reduce__(self):
+        return type(self), (self.rank, self.nproc, self.how, self.pid)
+
 
 def available_processes(device="cpu") -> int:
     """How many ranks this machine runs side by side: one per usable CPU core, or one per GPU."""
@@ -98,6 +117,11 @@ def _agent_scope() -> Iterator[None]:
 def _run_rank(fn: Callable, args: tuple, device, error_dir: str, forked: bool) -> Any:
     """One launched rank: one torch thread, the job's process group, ``fn(*args)``; an exception is saved for
     the launcher (which re-raises the first one) before the rank fails."""
+    # the agent stops the ranks with SIGTERM: at once (a forked rank inherits the agent's handler, whose
+    # exception an episode's error handling would catch, leaving the rank running until the agent's SIGKILL)
+    with contextlib.suppress(ValueError):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.environ.pop(distributed.LAUNCH_DIR_ENV, None)  # this launch's reports go to error_dir, not an outer one's
     torch.set_num_threads(1)
     if forked:  # a lock held by one of the parent's threads at fork time would never be released here
         from tqdm import tqdm
@@ -107,36 +131,57 @@ def _run_rank(fn: Callable, args: tuple, device, error_dir: str, forked: bool) -
     saved = False
     try:
         with process_group(device):
+            distributed.write_rank_pid(error_dir)
             try:
                 return fn(*args)
             except BaseException as err:
                 # saved before leaving the group: the other ranks see this one go only after
-                saved = _save_error(error_dir, err)
+                saved = distributed.save_rank_report(error_dir, err) is not None
                 raise
     except BaseException as err:
         if not saved:
-            _save_error(error_dir, err)
+            distributed.save_rank_report(error_dir, err)
         raise
 
 
-def _save_error(error_dir: str, err: BaseException) -> bool:
-    with contextlib.suppress(Exception):
-        path = Path(error_dir) / f"rank{os.environ.get('RANK', '0')}.pkl"
-        path.write_bytes(pickle.dumps((time.time(), picklable_error(err))))
-    return True
+def _pids(error_dir: str) -> dict[int, int]:
+    pids = {}
+    for marker in Path(error_dir).glob("rank*.pid"):
+        with contextlib.suppress(ValueError, OSError):
+            pids[int(marker.name[4:-4])] = int(marker.read_text())
+    return pids
 
 
-def _first_error(error_dir: str, failure) -> BaseException:
-    found = []
-    for path in Path(error_dir).glob("rank*.pkl"):
-        with contextlib.suppress(Exception):
-            found.append(pickle.loads(path.read_bytes()))
-    if found:  # the earliest is the cause; later ones are ranks that lost their peers
-        return min(found, key=lambda item: item[0])[1]
-    ranks = sorted(failure.failures)
-    first = failure.failures[ranks[0]]
-    how = f"signal {first.signal_name()}" if first.exitcode < 0 else f"exit code {first.exitcode}"
-    return DistributedError(f"rank {ranks[0]} of the local launch failed ({how}) without an error message")
+def _first_failure(error_dir: str, failure, nproc: int) -> tuple[str, Any]:
+    """What stopped a launch: ``("error", (rank, exception))``, the earliest error a rank raised by itself
+    (not a lost connection to a rank that had died), else ``("died", RankDiedError)``, the rank that ended
+    without an error (a signal), else ``("error", ...)`` the earliest error at all, else ``("unknown", ...)``."""
+    reports = distributed.read_rank_reports(error_dir)
+    exits = {int(r): f.exitcode for r, f in failure.failures.items()}  # in the order the agent saw them
+    pids = _pids(error_dir)
+    own = sorted((rep["time"], r) for r, rep in reports.items() if not rep.get("lost"))
+    if own:
+        r = own[0][1]
+        return "error", (r, reports[r]["error"])
+    # ranks that ended without reporting an error: first those a failing rank saw gone (its error only said so),
+    # then those the agent reported, a signal other than its own SIGTERM (it stops the others so) first
+    seen_gone: dict[int, int | None] = {}
+    for _, r in sorted((rep["time"], r) for r, rep in reports.items()):
+        for peer, code in reports[r]["lost"].items():
+            if peer not in reports and seen_gone.get(peer) is None:
+                seen_gone[peer] = code
+    silent = [r for r in exits if r not in reports and exits[r] != 0]
+    by_agent = sorted(silent, key=lambda r: exits[r] == -signal.SIGTERM)  # stable: the agent's order
+    candidates = [*seen_gone, *by_agent]
+    if candidates:
+        r = candidates[0]
+        code = exits[r] if exits.get(r) not in (None, 0) else seen_gone.get(r)
+        how = describe_exit(code) if code is not None else "ended without an error message"
+        return "died", RankDiedError(r, nproc, how, pids.get(r))
+    if reports:
+        r = min(reports, key=lambda r: reports[r]["time"])
+        return "error", (r, reports[r]["error"])
+    return "unknown", None
 
 
 def launch(fn: Callable, *args, nproc: int, device="cpu", start_method: str = "spawn") -> Any:
@@ -157,7 +202,14 @@ def launch(fn: Callable, *args, nproc: int, device="cpu", start_method: str = "s
             results = elastic_launch(_launch_config(nproc, start_method), _run_rank)(
                 fn, args, str(device), error_dir, start_method == "fork")
         except ChildFailedError as failure:
-            raise _first_error(error_dir, failure) from None
+            kind, found = _first_failure(error_dir, failure, nproc)
+            if kind == "error":
+                raise found[1] from None
+            if kind == "died":
+                raise found from None
+            r = min(failure.failures)
+            raise RankDiedError(r, nproc, describe_exit(failure.failures[r].exitcode) + " without an error message"
+                                ) from None
         except RendezvousError as err:
             raise DistributedError(f"rendezvous failed: the {nproc} local ranks did not meet: {err}") from None
     return results[0]
@@ -171,16 +223,39 @@ def launch_command(argv: Sequence[str], nproc: int, device="cpu") -> int:
     from torch.distributed.launcher.api import elastic_launch
 
     check_local_processes(nproc, device)
-    with _agent_scope():
+    with tempfile.TemporaryDirectory(prefix="sril_launch_") as report_dir, _agent_scope(), \
+            _environ(distributed.LAUNCH_DIR_ENV, report_dir):
         try:
             elastic_launch(_launch_config(nproc, "spawn"), sys.executable)("-m", "sril_trl", *argv)
         except ChildFailedError as failure:
-            codes = {r: f.exitcode for r, f in failure.failures.items()}
-            if 2 in codes.values():  # a one-line error, already printed by the rank
+            codes = {int(r): f.exitcode for r, f in failure.failures.items()}
+            kind, found = _first_failure(report_dir, failure, nproc)
+            if kind == "died":
+                raise found from None
+            if kind == "error":
+                r = found[0]
+                if codes.get(r) == 2:  # a one-line error, already printed by the rank
+                    return 2
+            elif 2 in codes.values():
                 return 2
-            r = min(codes)
-            raise DistributedError(f"rank {r} of {nproc} failed with exit code {codes[r]} (its output is above); "
+            else:
+                r = min(codes)
+            raise DistributedError(f"rank {r} of {nproc} failed with exit code {codes.get(r)} (its output is above); "
                                    "the other ranks were stopped") from None
         except RendezvousError as err:
             raise DistributedError(f"rendezvous failed: the {nproc} local ranks did not meet: {err}") from None
     return 0
+
+
+@contextlib.contextmanager
+def _environ(name: str, value: str) -> Iterator[None]:
+    """``os.environ[name] = value`` for the block (the ranks the agent starts inherit it)."""
+    before = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before

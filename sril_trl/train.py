@@ -52,9 +52,9 @@ from tqdm.auto import tqdm
 from sril_trl import distributed, keys
 from sril_trl.data.chunks import (ChunkDataset, check_dataset, check_finite, episode_segments, load_source,
                                   split_episodes)
-from sril_trl.data.demos import atomic_write_json
+from sril_trl.data.demos import atomic_write_json, check_task, dataset_fingerprint, write_error
 from sril_trl.data.lock import output_lock
-from sril_trl.errors import NonFiniteError
+from sril_trl.errors import NonFiniteError, WriteError
 from sril_trl.envs.control import ServoGains
 from sril_trl.modules import (
     CHECKPOINT_NAME,
@@ -99,6 +99,9 @@ class TrainConfig:
             mapping, :class:`~sril_trl.envs.control.ServoGains`; default: the dataset's ``"gains"``, i.e. the
             servos its demonstrations were recorded or re-simulated with, else ``"stock"``).
         device: torch device; progress: show a tqdm bar; resume: continue ``out/checkpoint.pt``.
+        allow_data_change: let ``resume`` continue on a dataset other than the checkpoint's (by default a
+            dataset whose content differs from the one recorded in the checkpoint, ``data_fingerprint``, is
+            refused); the checkpoint then records the new one.
         threads: torch intra-op threads while training (``torch.set_num_threads``; default: the current
             count, ``sril`` sets 1). The count is saved in the checkpoint and reused on ``resume``, since a
             bit-exact resume needs the same one (a different explicit value is used with a warning).
@@ -130,6 +133,7 @@ class TrainConfig:
     progress: bool = True
     resume: bool = False
     threads: int | None = None
+    allow_data_change: bool = False
 
     def policy_kwargs(self) -> dict:
         kwargs = dict(PAPER_CONFIG) if self.paper else {}
@@ -215,13 +219,41 @@ def _check_resume(cfg: TrainConfig, policy_kwargs: dict, saved_config: dict) -> 
             )
 
 
+def _check_resume_data(cfg: TrainConfig, resumed: dict, ckpt_path: Path, data_dir: str | None,
+                       fingerprint: str | None) -> None:
+    """A resume continues on the checkpoint's dataset: the same content (``data_fingerprint``), wherever it is."""
+    saved = resumed.get("data_fingerprint")
+    if saved is None or fingerprint is None:
+        if saved is None and fingerprint is not None:
+            logger.info("resume: %s records no dataset identity (older checkpoint): %s not compared", ckpt_path,
+                        data_dir)
+        return
+    if saved == fingerprint:
+        return
+    trained_on = resumed.get("data_dir")
+    where = f" (it was trained on {trained_on})" if trained_on and trained_on != data_dir else ""
+    if cfg.allow_data_change:
+        logger.warning("resume: %s is not the dataset %s was trained on%s; continuing on it (allow_data_change)",
+                       data_dir, ckpt_path, where)
+        return
+    raise ValueError(
+        f"resume: {data_dir} is not the dataset {ckpt_path} was trained on{where}: its content differs ("
+        f"{'replaced or re-recorded since; ' if not where else ''}dataset fingerprint {fingerprint[:12]}, the "
+        f"checkpoint's {saved[:12]}); resume with that dataset, train into a new "
+        "--out, or pass --allow-data-change (allow_data_change=True) to continue on this one")
+
+
 def train(config: TrainConfig | dict, *, data=None) -> Path:
     """Train a chunk policy; returns the path of the final ``RUN/checkpoint.pt``.
 
     The run directory is locked while training (``RUN.lock``, :func:`~sril_trl.data.lock.output_lock`).
-    The dataset is checked first: its files against their recorded sizes (read-only), its floating entries
-    for NaN/inf (:func:`check_finite`), its task against ``config.task``; a non-finite loss stops training
-    with :class:`~sril_trl.errors.NonFiniteError` naming the step.
+    The dataset is checked first: its metadata against its checksum and its files against their recorded sizes
+    (read-only), its task (a known one, whose ``env_state`` and ``action`` sizes the data has,
+    :func:`~sril_trl.data.demos.check_task`) against ``config.task``, its floating entries for NaN/inf
+    (:func:`check_finite`) and, on ``resume``, its identity against the checkpoint's (``data_fingerprint``:
+    another dataset is refused unless ``config.allow_data_change``); a non-finite loss stops training with
+    :class:`~sril_trl.errors.NonFiniteError` naming the step. A full disk is a
+    :class:`~sril_trl.errors.WriteError` naming the file (the checkpoints written before it are kept).
 
     Threads: ``sril train`` runs with ``torch.set_num_threads(1)`` (its ``--threads`` default); from Python
     the current ``torch.get_num_threads()`` is used unless ``config.threads`` is given. The count is saved in
@@ -242,6 +274,13 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
             # one writer: rank 0 holds the run's lock (every rank fails if it cannot)
             distributed.run_on_main(lambda: stack.enter_context(output_lock(cfg.out)) and None)
             return _train(cfg)
+    except WriteError:
+        raise
+    except OSError as err:  # a full disk anywhere else in the run directory: one line naming the file
+        failure = write_error(err, err.filename or cfg.out, "the checkpoints written before it are kept")
+        if failure is None:
+            raise
+        raise failure from None
     finally:
         torch.set_num_threads(threads_before)
 
@@ -319,14 +358,26 @@ def _train(cfg: TrainConfig) -> Path:
     if resumed is not None:
         _check_resume(cfg, policy_kwargs, resumed["config"])
     data_task = meta.get("task")
+    shapes = {key: tuple(flat.get(key).shape) for key in (keys.ENV_STATE, ("next", *keys.ENV_STATE), keys.ACTION_KEY)
+              if flat.get(key, None) is not None}
+    if data_dir is not None:  # a known task, whose sizes the data has
+        check_task(data_task, shapes, data_dir)
     if cfg.task is not None and data_task is not None and cfg.task != data_task:
         raise ValueError(
             f"task {cfg.task!r} does not match the dataset's: {data_dir} holds demos of {data_task!r} "
             "(the dataset's task decides; leave task unset)"
         )
     task = cfg.task or data_task
+    if cfg.task is not None and data_task is None:
+        from sril_trl.envs import get_task
+
+        get_task(cfg.task)  # unknown: ValueError listing the known ones
+        check_task(cfg.task, shapes, "the training data")
     if resumed is not None and resumed.get("task") is not None and task is not None and resumed["task"] != task:
         raise ValueError(f"resume: {ckpt_path} was trained for task {resumed['task']!r}, the data is {task!r}")
+    fingerprint = dataset_fingerprint(meta) if data_dir is not None else None
+    if resumed is not None:
+        _check_resume_data(cfg, resumed, ckpt_path, data_dir, fingerprint)
     gains = ServoGains.resolve(cfg.gains if cfg.gains is not None else meta.get("gains"))
 
     train_idx, val_idx = split_episodes(flat, cfg.val_episodes, cfg.seed)
@@ -390,7 +441,7 @@ def _train(cfg: TrainConfig) -> Path:
     def checkpoint(path: Path, resumable: bool = True) -> None:
         """Rank 0 writes; a resumable checkpoint is collective (every rank's RNG streams, replica check)."""
         extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir,
-                     gains=gains.to_dict())
+                     data_fingerprint=fingerprint, gains=gains.to_dict())
         if resumable:
             rng = {"sampler": gen.get_state(), "torch": torch.get_rng_state()}
             if world > 1:

@@ -188,3 +188,58 @@ def test_verify(capsys, dataset):
     code, lines, _ = run_cli(capsys, "verify", str(dataset))
     assert code == 2 and lines == [f"sril verify: {dataset}/storage/action.memmap does not match its checksum in "
                                    f"{dataset}/meta.json (the file was modified or corrupted)"]
+
+
+# -- issue 28 -----------------------------------------------------------------------------------------
+
+
+def test_verify_refuses_an_edited_meta_json(capsys, dataset):
+    meta = json.loads((dataset / "meta.json").read_text())
+    meta["task"] = "bimanual_insertion"
+    (dataset / "meta.json").write_text(json.dumps(meta))
+    code, lines, _ = run_cli(capsys, "verify", str(dataset))
+    assert code == 2 and lines == [f"sril verify: {dataset}/meta.json does not match its meta_checksum (the metadata, "
+                                   "its task or its checksums, was edited after the dataset was written); restore it, "
+                                   "or re-record the dataset"]
+
+
+def test_train_resume_refuses_a_replaced_dataset(capsys, tmp_path, dataset):
+    run = tmp_path / "run"
+    assert run_cli(capsys, "train", "--data", str(dataset), "--out", str(run), *TINY)[0] == 0
+    save_demos(synthetic_dataset([8, 9, 7], seed=4), dataset, {"task": "transfer_cube"}, overwrite=True)
+    code, lines, _ = run_cli(capsys, "train", "--out", str(run), "--resume", "--steps", "3", "--no-progress")
+    assert code == 2 and len(lines) == 1
+    assert lines[0].startswith(f"sril train: resume: {dataset} is not the dataset {run}/checkpoint.pt was trained on: "
+                               "its content differs (replaced or re-recorded since; dataset fingerprint ")
+    assert lines[0].endswith("or pass --allow-data-change (allow_data_change=True) to continue on this one")
+    code, lines, _ = run_cli(capsys, "train", "--out", str(run), "--resume", "--steps", "3", "--no-progress",
+                             "--allow-data-change")
+    assert code == 0 and lines == [] and load_checkpoint(run)["step"] == 3
+    code, _, _ = run_cli(capsys, "train", "--out", str(run), "--resume", "--steps", "4", "--no-progress")
+    assert code == 0  # the checkpoint now records the new dataset (and the override is not inherited)
+    assert load_checkpoint(run)["train_config"]["allow_data_change"] is False
+
+
+def _enospc(*args, **kwargs):
+    import errno
+
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_a_full_disk_is_one_line(capsys, tmp_path, dataset, monkeypatch):
+    import sril_trl.envs
+
+    monkeypatch.setattr(sril_trl.envs, "run_expert", lambda task, seed, *, episode=0, **kw: (
+        synthetic_dataset([6], seed=seed).set("episode", torch.full((6,), episode)), True))
+    monkeypatch.setattr(os, "posix_fallocate", _enospc)
+    out = tmp_path / "cube"
+    code, lines, _ = run_cli(capsys, "record", "--task", "transfer_cube", "--episodes", "2", "--out", str(out))
+    assert code == 2 and lines == [f"sril record: cannot write episode {out}.partial/ep_00000: No space left on "
+                                   f"device; the partial episode was removed; {out}.partial keeps the 0 episode(s) "
+                                   "recorded so far: free some space and run the same command to resume"]
+    assert not lock_path(out).exists()
+    monkeypatch.setattr(os, "fsync", _enospc)
+    code, lines, _ = run_cli(capsys, "train", "--data", str(dataset), "--out", str(tmp_path / "run"), *TINY)
+    assert code == 2 and lines == [f"sril train: cannot write {tmp_path}/run/config.json: No space left on device; "
+                                   "the partial file was removed"]
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == []

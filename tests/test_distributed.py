@@ -304,3 +304,83 @@ def test_sril_eval_on_two_ranks_and_on_two_workers_writes_the_serial_report(tmp_
     serial = _without_timings(json.loads((tmp_path / "serial.json").read_text()))
     for name in ("ranks", "workers"):
         assert _without_timings(json.loads((tmp_path / f"{name}.json").read_text())) == serial
+
+
+# -- issue 28: a rank killed by a signal is named, with how it ended --------------------------------------
+
+
+def _dies_or_waits(victim: int, survivor: str):
+    """A sharded-evaluation rank: ``victim`` kills itself (SIGKILL) once the other rank is in a collective (or
+    busy computing); the other waits in a barrier or sleeps."""
+    import time
+
+    def rank_fn(policy, task, variant, kwargs):
+        if distributed.rank() == victim:
+            time.sleep(0.5)
+            os.kill(os.getpid(), signal.SIGKILL)
+        if survivor == "barrier":
+            distributed.barrier()
+        else:
+            time.sleep(60)  # stopped by the agent's SIGTERM at once, not after its 30 s grace period
+    return rank_fn
+
+
+@pytest.mark.parametrize("victim, survivor", [(1, "barrier"), (1, "busy"), (0, "barrier")])
+def test_a_worker_killed_by_a_signal_is_one_error_naming_it_and_its_seeds(monkeypatch, victim, survivor):
+    import time
+
+    import sril_trl.evaluation.sharded as sharded
+
+    monkeypatch.setattr(sharded, "_evaluate_rank", _dies_or_waits(victim, survivor))  # forked ranks inherit it
+    seeds = "seeds 201, 203, 205" if victim == 1 else "seeds 200, 202, 204"
+    start = time.monotonic()
+    with pytest.raises(DistributedError) as err:
+        evaluate(_policy(), "transfer_cube", "act_te", episodes=6, seed=200, workers=2, progress=False)
+    assert str(err.value) == (f"worker {victim} of 2 (3 episodes, {seeds}) was killed by SIGKILL; the other worker "
+                              "was stopped and no report was written")
+    assert time.monotonic() - start < 20
+
+
+def _fake_agent(codes: dict, reports: dict):
+    """torch's elastic_launch, as if the ranks had ended with ``codes`` (in the order the agent saw them), having
+    written their pids and ``reports`` (rank -> (exit code of its lost peers, or None for an own error))."""
+    import pickle
+
+    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError, ProcessFailure
+
+    def elastic_launch(config, entrypoint):
+        def run(*args):
+            folder = Path(os.environ[distributed.LAUNCH_DIR_ENV])
+            for r in codes:
+                (folder / f"rank{r}.pid").write_text(str(1000 + r))
+            for r, lost in reports.items():
+                (folder / f"rank{r}.pkl").write_bytes(pickle.dumps(
+                    {"time": float(r), "error": RuntimeError("Connection closed by peer") if lost else
+                     FileNotFoundError("no such file"), "lost": lost or {}}))
+            raise ChildFailedError("sril_trl", {r: ProcessFailure(local_rank=r, pid=1000 + r, exitcode=c,
+                                                                  error_file="/nonexistent") for r, c in codes.items()})
+        return run
+    return elastic_launch
+
+
+@pytest.mark.parametrize("codes, reports, line", [
+    # the agent saw rank 0 first (stopped by its SIGTERM), rank 1 died of SIGKILL: issue 28's probe
+    ({0: -15, 1: -9}, {}, "sril train: rank 1 of 2 (pid 1001) was killed by SIGKILL; the other ranks were stopped"),
+    # rank 0 lost its connection to rank 1, then ended quietly (exit 3): rank 1 is named
+    ({0: 3, 1: -9}, {0: {1: -9}}, "sril train: rank 1 of 2 (pid 1001) was killed by SIGKILL; the other ranks were "
+                                  "stopped"),
+    ({1: -15, 0: -15}, {1: {0: None}}, "sril train: rank 0 of 2 (pid 1000) was killed by SIGTERM; the other ranks "
+                                       "were stopped"),
+    # a rank's own error, printed by it as one line (exit 2): nothing more
+    ({1: 2, 0: -15}, {1: None}, None),
+])
+def test_sril_train_nproc_names_the_rank_that_died_first(monkeypatch, tmp_path, capsys, codes, reports, line):
+    import torch.distributed.launcher.api as api
+
+    from sril_trl.cli import main
+
+    monkeypatch.setattr(api, "elastic_launch", _fake_agent(codes, reports))
+    assert main(["train", "--data", str(tmp_path), "--nproc", "2", "--out", str(tmp_path / "r")]) == 2
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("sril")]
+    assert lines == ([line] if line else [])
+    assert distributed.LAUNCH_DIR_ENV not in os.environ

@@ -15,6 +15,7 @@ import torch
 from sril_trl import keys
 from sril_trl.data import export_lerobot, import_lerobot, load_episodes, load_meta, read_lerobot
 from sril_trl.data.synthetic import synthetic_dataset
+from test_lerobot_layout import lerobot_rules_on_every_export  # noqa: F401  (autouse: LeRobot's rules on every export)
 
 H, W = 24, 32
 
@@ -39,7 +40,7 @@ def test_round_trip_synthetic(tmp_path):
     info = export_lerobot(data, tmp_path / "lr", task="transfer_cube")
     assert info["codebase_version"] == "v3.0" and info["fps"] == 50 and info["total_frames"] == 17
     assert info["features"]["observation.images.top"]["dtype"] == "video"
-    assert info["features"]["observation.state"]["names"]["motors"][0] == "left_waist"
+    assert info["features"]["observation.state"]["names"][0] == "left_waist"
     for rel in ("meta/info.json", "meta/stats.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet",
                 "data/chunk-000/file-000.parquet", "videos/observation.images.top/chunk-000/file-000.mp4"):
         assert (tmp_path / "lr" / rel).is_file(), rel
@@ -188,8 +189,9 @@ def test_export_plain_then_import_derives(tmp_path):
     export_lerobot(data, tmp_path / "lr", task="transfer_cube", extras=False)
     assert not (tmp_path / "lr/meta/sril_trl.json").exists()
     back, meta = read_lerobot(tmp_path / "lr", task="transfer_cube")
-    assert meta["derived"] == ["action_qvel", "eeft", "env_state", "last_action", "qvel"]
+    assert meta["derived"] == ["action_qvel", "eeft", "last_action", "qvel"] and meta["missing"] == ["eeft"]
     assert torch.equal(back[keys.QPOS], data[keys.QPOS]) and torch.equal(back["action"], data["action"])
+    assert torch.equal(back[keys.ENV_STATE], data[keys.ENV_STATE])  # the object poses: a standard LeRobot feature
     # the synthetic qpos reaches the target a step later: derived qvel / action_qvel are the true ones
     assert torch.allclose(back[keys.QVEL], data[keys.QVEL], atol=1e-4)
     assert torch.allclose(back[keys.ACTION_QVEL], data[keys.ACTION_QVEL], atol=1e-4)

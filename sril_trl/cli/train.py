@@ -43,6 +43,9 @@ def register(subparsers) -> None:
     p.add_argument("--obs", choices=("state", "pixels"), help="observation mode (default state)")
     p.add_argument("--out", default="runs/train", help="run directory (default runs/train)")
     p.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT_NAME}")
+    p.add_argument("--allow-data-change", action="store_true",
+                   help="with --resume: continue even though the dataset's content is not the one the checkpoint was "
+                   "trained on (refused by default)")
     p.add_argument("--paper", action="store_true", default=None,
                    help="paper sizes: pixels 480x640, resnet34, d_model 512, K=100")
     p.add_argument("--steps", type=int, help="total optimizer steps (default 2000)")
@@ -126,7 +129,8 @@ def config_from_args(args: argparse.Namespace):
     policy.update({v: getattr(args, k) for k, v in _POLICY_ARGS.items() if getattr(args, k, None) is not None})
     if getattr(args, "threads", None) is not None:  # the global --threads, when given explicitly
         given["threads"] = args.threads
-    config = {**base, **given, "policy": policy, "resume": args.resume, "progress": not args.no_progress}
+    config = {**base, **given, "policy": policy, "resume": args.resume, "progress": not args.no_progress,
+              "allow_data_change": bool(getattr(args, "allow_data_change", False))}  # never inherited from the run
     return TrainConfig(**config)
 
 

@@ -2,14 +2,20 @@
 
 A dataset folder holds ``storage/`` (the flat steps, :meth:`TensorDict.memmap` layout, opened in place
 by a :class:`~torchrl.data.LazyMemmapStorage`) and ``meta.json`` (task, observation config, expert success
-rate, episode lengths, ..., and a blake2b checksum of every storage file). Folders are written under a
-temporary name and renamed when complete, so a half-written dataset is never mistaken for a good one.
+rate, episode lengths, ..., a blake2b checksum of every storage file, and ``meta_checksum``: the blake2b of
+the other fields of ``meta.json`` itself, so an edited task or checksum is caught too). Folders are written
+under a temporary name (``.NAME.ID.writing``, its writer recorded in it) and renamed when complete, so a
+half-written dataset is never mistaken for a good one; the files are allocated on disk before they are
+mapped and written (a full disk is an error naming the dataset, never a SIGBUS), and a temporary folder
+left by a killed writer is removed by the next writer of the same dataset.
 
-Opening a dataset (:func:`load_episodes`, :func:`load_demos`) always checks every storage file against the
-shape and dtype recorded for it (a truncated or missing file is an error naming it, never zeros) and maps the
-files read-only and copy-on-write: nothing on disk is ever modified by a reader. :func:`verify_dataset`
-(``sril verify DIR``, or ``load_demos(DIR, verify=True)``) also checks the checksums. Datasets written before
-checksums were recorded still load (sizes checked only).
+Opening a dataset (:func:`load_episodes`, :func:`load_demos`) always checks ``meta.json`` against its
+``meta_checksum``, every storage file against the shape and dtype recorded for it (a truncated or missing
+file is an error naming it, never zeros) and, for a known task, the ``env_state`` and ``action`` sizes
+against the task's; it maps the files read-only and copy-on-write: nothing on disk is ever modified by a
+reader. :func:`verify_dataset` (``sril verify DIR``, or ``load_demos(DIR, verify=True)``) also checks the
+storage checksums and that the task is a known one. Datasets written before the checksums were recorded still
+load (sizes checked only).
 
 Examples:
     >>> import tempfile, os
@@ -20,11 +26,13 @@ Examples:
     >>> rb = load_demos(path, batch_size=4)
     >>> len(rb), rb.sample()["action"].shape, load_meta(path)["episode_lengths"]
     (22, torch.Size([4, 14]), [10, 12])
-    >>> verify_dataset(path)["checksums"]
-    'ok'
+    >>> verify_dataset(path)["checksums"], verify_dataset(path)["meta"]
+    ('ok', 'ok')
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import json
 import logging
@@ -41,7 +49,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from sril_trl import keys
-from sril_trl.errors import DataIntegrityError
+from sril_trl.data.lock import remove_orphans, write_owner
+from sril_trl.errors import DataIntegrityError, WriteError
 
 __all__ = [
     "FORMAT",
@@ -54,6 +63,11 @@ __all__ = [
     "atomic_write_json",
     "verify_dataset",
     "file_checksums",
+    "write_memmap",
+    "meta_checksum",
+    "check_task",
+    "dataset_fingerprint",
+    "write_error",
 ]
 
 logger = logging.getLogger(__name__)
@@ -66,17 +80,55 @@ CHECKSUM_ALGORITHM = "blake2b"
 _CHUNK = 1 << 22
 #: entries every dataset has (the TED layout with an episode index)
 REQUIRED_KEYS = ("action", keys.EPISODE, ("next", "done"))
+#: the field of meta.json holding the checksum of its other fields
+META_CHECKSUM = "meta_checksum"
+#: write failures reported as one line (WriteError) instead of a traceback: the storage is full or read-only
+WRITE_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EFBIG", "EROFS") if hasattr(errno, n))
+
+
+def write_error(err: BaseException, path: str | os.PathLike, outcome: str, what: str = "") -> WriteError | None:
+    """The one-line :class:`~sril_trl.errors.WriteError` of an ``OSError`` (full disk, quota, read-only file
+    system) raised while writing ``path``; None for any other error (re-raise it as it is).
+
+    The message is ``cannot write [WHAT ]PATH: <strerror>; OUTCOME`` (``outcome``: what became of the partial
+    files, e.g. ``"the partial files were removed"``); a ``WriteError`` of an inner write is reworded so.
+
+    Examples:
+        >>> import errno
+        >>> str(write_error(OSError(errno.ENOSPC, "No space left on device"), "runs/a/log.json", "nothing kept"))
+        'cannot write runs/a/log.json: No space left on device; nothing kept'
+        >>> write_error(ValueError("x"), "p", "") is None
+        True
+    """
+    if not isinstance(err, OSError) or err.errno not in WRITE_ERRNOS:
+        return err if isinstance(err, WriteError) else None
+    out = WriteError(f"cannot write {what + ' ' if what else ''}{path}: {os.strerror(err.errno)}; {outcome}")
+    out.errno, out.path = err.errno, str(path)  # (filename would change str(out))
+    return out
 
 
 def atomic_write_json(obj: Any, path: str | os.PathLike) -> None:
-    """Write JSON to ``path`` through a temporary file and an atomic rename."""
+    """Write JSON to ``path`` through a temporary file and an atomic rename.
+
+    A failed write removes the temporary file and leaves ``path`` as it was (a full disk is a
+    :class:`~sril_trl.errors.WriteError` naming ``path``).
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=_json_default)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2, default=_json_default)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        failure = write_error(err, path, "the partial file was removed" + (
+            f" and the previous {path.name} is kept" if path.exists() else ""))
+        if failure is not None:
+            raise failure from None
+        raise
 
 
 def _json_default(obj):
@@ -103,10 +155,104 @@ def split_episodes(data: TensorDictBase, episode_key=keys.EPISODE) -> list[Tenso
     return list(data.split(episode_lengths(data, episode_key), 0))
 
 
+def _nbytes(data: TensorDictBase) -> int:
+    return sum(v.numel() * v.element_size() for v in data.values(include_nested=True, leaves_only=True)
+               if isinstance(v, torch.Tensor))
+
+
+def _check_free_space(folder: Path, need: int, path: Path, outcome: str) -> None:
+    """A :class:`~sril_trl.errors.WriteError` now (before anything is written) when ``folder``'s file system
+    has less than ``need`` bytes free (the allocation below catches what this check cannot: quotas, races)."""
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if free < need:
+        err = WriteError(f"cannot write {path}: No space left on device ({need} bytes needed, {free} free on its "
+                         f"file system); {outcome}")
+        err.errno, err.path = errno.ENOSPC, str(path)
+        raise err
+
+
+def _allocate(file: Path, size: int) -> None:
+    """Create ``file`` with ``size`` bytes of disk reserved: written through a memory map on a full disk, a page
+    that cannot be allocated kills the process (SIGBUS); an allocation fails with ENOSPC instead."""
+    file.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(file, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as err:
+            if err.errno not in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+                raise
+            os.ftruncate(fd, size)  # no allocation on this file system: the free-space check stands alone
+    finally:
+        os.close(fd)
+
+
+def write_memmap(data: TensorDictBase, folder: str | os.PathLike) -> None:
+    """``data.memmap(folder)`` (the same files, byte for byte) with every file's disk space allocated before it
+    is mapped and written, so a full disk raises ``OSError(ENOSPC)`` instead of killing the process (SIGBUS).
+
+    Examples:
+        >>> import tempfile
+        >>> from tensordict import TensorDict
+        >>> folder = tempfile.mkdtemp() + "/td"
+        >>> write_memmap(TensorDict({"x": torch.arange(3.0)}, [3]), folder)
+        >>> TensorDict.load_memmap(folder)["x"].tolist()
+        [0.0, 1.0, 2.0]
+    """
+    folder = Path(folder)
+    allocated = set()
+    for key, value in data.items(include_nested=True, leaves_only=True):
+        if isinstance(value, torch.Tensor) and value.numel():
+            key = (key,) if isinstance(key, str) else key
+            file = folder.joinpath(*key[:-1], f"{key[-1]}.memmap")
+            _allocate(file, value.numel() * value.element_size())
+            allocated.add(str(file))
+    try:  # maps the allocated files as they are (same size: nothing to extend)
+        storage = data.memmap_like(folder, existsok=True, num_threads=0)
+    except RuntimeError as err:  # torch.from_file extending a file on a full disk
+        if "No space left on device" in str(err):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder)) from None
+        raise
+    for value in storage.values(include_nested=True, leaves_only=True):
+        filename = getattr(value, "filename", None)
+        if filename is not None and value.numel() and str(filename) not in allocated:
+            _allocate(Path(filename), value.numel() * value.element_size())
+    storage.update_(data)
+
+
+def _canonical(meta: dict) -> dict:
+    """``meta`` as it reads back from JSON (tuples as lists, tensors as lists, ...)."""
+    return json.loads(json.dumps(meta, default=_json_default))
+
+
+def meta_checksum(meta: dict) -> dict:
+    """The ``meta_checksum`` entry of a dataset's metadata: the blake2b of its other fields (canonical JSON).
+
+    Examples:
+        >>> a = meta_checksum({"task": "transfer_cube", "episodes": 2})
+        >>> a == meta_checksum({"episodes": 2, "task": "transfer_cube", "meta_checksum": "anything"})
+        True
+        >>> a == meta_checksum({"task": "bimanual_insertion", "episodes": 2})
+        False
+    """
+    fields = {k: v for k, v in meta.items() if k != META_CHECKSUM}
+    text = json.dumps(_canonical(fields), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return {"algorithm": CHECKSUM_ALGORITHM, "digest": hashlib.blake2b(text.encode(), digest_size=32).hexdigest()}
+
+
 def save_demos(
     data: TensorDictBase, path: str | os.PathLike, meta: dict | None = None, *, overwrite: bool = False
 ) -> dict:
-    """Write flat TED steps and their metadata to ``path`` atomically; returns the metadata written."""
+    """Write flat TED steps and their metadata to ``path`` atomically; returns the metadata written.
+
+    The steps go to a temporary sibling ``.NAME.ID.writing`` renamed to ``path`` when complete (temporary
+    folders left by killed writers are removed first, :func:`~sril_trl.data.lock.remove_orphans`). A full
+    disk is a :class:`~sril_trl.errors.WriteError` naming ``path``, the partial files removed and an existing
+    dataset at ``path`` unchanged.
+    """
     path = Path(path)
     if data.ndim != 1:
         raise ValueError(f"demos must be flat over steps (1 batch dim), got batch_size {list(data.batch_size)}")
@@ -116,11 +262,17 @@ def save_demos(
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_orphans(path, (".writing", ".old"))
+    existed = path.exists()
+    outcome = "the partial files were removed" + (f" and the existing {path.name} is unchanged" if existed else "")
+    _check_free_space(path.parent, _nbytes(data), path, outcome)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.writing")
     tmp.mkdir()
     try:
-        data.memmap(tmp / STORAGE_DIR, num_threads=0)
+        owner = write_owner(tmp)
+        write_memmap(data, tmp / STORAGE_DIR)
         meta = dict(meta or {})
+        meta.pop(META_CHECKSUM, None)
         lengths = episode_lengths(data)
         meta.update(
             format=FORMAT,
@@ -131,16 +283,22 @@ def save_demos(
             checksums={"algorithm": CHECKSUM_ALGORITHM, "files": file_checksums(tmp / STORAGE_DIR)},
             complete=True,
         )
+        meta = _canonical(meta)
+        meta[META_CHECKSUM] = meta_checksum(meta)
         atomic_write_json(meta, tmp / META_FILE)
-        if path.exists():
+        owner.unlink()
+        if existed:
             old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.old")
             os.replace(path, old)
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        failure = write_error(err, path, outcome, "the dataset")
+        if failure is not None:
+            raise failure from None
         raise
     return meta
 
@@ -244,17 +402,102 @@ def _check_checksums(storage: Path, recorded: dict) -> int:
     return len(files)
 
 
-def verify_dataset(path: str | os.PathLike, *, checksums: bool = True) -> dict:
-    """Check a dataset: its metadata, every storage file's size against its recorded shape and dtype,
-    the required entries, the episode count and, with ``checksums``, each file's recorded checksum.
+def _check_meta_checksum(path: Path, meta: dict) -> str:
+    recorded = meta.get(META_CHECKSUM)
+    if recorded is None:
+        return "not recorded"
+    meta_file = path / META_FILE
+    if not isinstance(recorded, dict) or recorded.get("algorithm") != CHECKSUM_ALGORITHM:
+        raise DataIntegrityError(f"{meta_file}: unknown {META_CHECKSUM} {recorded!r}")
+    if recorded.get("digest") != meta_checksum(meta)["digest"]:
+        raise DataIntegrityError(
+            f"{meta_file} does not match its {META_CHECKSUM} (the metadata, its task or its checksums, was edited "
+            "after the dataset was written); restore it, or re-record the dataset")
+    return "ok"
 
-    Returns ``{"path", "files", "bytes", "steps", "episodes", "checksums"}`` (``checksums``: ``"ok"``,
-    ``"skipped"`` or ``"not recorded"`` for a dataset written before they were); raises
-    :class:`~sril_trl.errors.DataIntegrityError` (or ``FileNotFoundError``/``ValueError`` for a folder that is
-    not a complete dataset) naming the first bad file.
+
+#: per-step entries whose size a task fixes: key -> (what, the size for a task)
+def _task_sizes(task) -> dict:
+    return {keys.ENV_STATE: ("env_state", task.env_state_dim), ("next", *keys.ENV_STATE): ("env_state", task.env_state_dim),
+            keys.ACTION_KEY: ("action", keys.ACTION_DIM)}
+
+
+def check_task(task: Any, shapes: dict, where: str, *, known: bool = True) -> None:
+    """Check a dataset's task name and per-step sizes: ``shapes`` maps entry keys (tuples) to their shapes
+    ([steps, size]); ``where`` names the dataset in the message.
+
+    ``task`` None (synthetic data) is not checked. A name that is no registered task is an error with
+    ``known`` (training, ``sril verify``), else skipped; a known task's ``env_state`` and ``action`` sizes must
+    be the task's (a dataset labelled with another task's name fails here, not at evaluation).
+
+    Examples:
+        >>> check_task("transfer_cube", {("observation", "env_state"): [10, 14]}, "demos")
+        Traceback (most recent call last):
+        ...
+        sril_trl.errors.DataIntegrityError: demos holds env_state of size 14 per step, but its task 'transfer_cube' has 7: the dataset is labelled with another task than the one it was recorded for
+        >>> check_task("transfer_cub", {}, "demos")
+        Traceback (most recent call last):
+        ...
+        sril_trl.errors.DataIntegrityError: demos names the task 'transfer_cub', which is not a known task (known: bimanual_extraction, ...)
+    """
+    if task is None:
+        return
+    from sril_trl.envs.tasks import TASKS
+
+    if not isinstance(task, str) or task not in TASKS:
+        if known:
+            raise DataIntegrityError(f"{where} names the task {task!r}, which is not a known task (known: "
+                                     f"{', '.join(sorted(TASKS))})")
+        logger.warning("%s names the task %r, which is not a known task", where, task)
+        return
+    shapes = {(k,) if isinstance(k, str) else tuple(k): v for k, v in shapes.items()}
+    for key, (what, size) in _task_sizes(TASKS[task]).items():
+        shape = shapes.get(tuple(key))
+        if shape is not None and len(shape) >= 2 and int(shape[-1]) != size:
+            raise DataIntegrityError(
+                f"{where} holds {what} of size {int(shape[-1])} per step, but its task {task!r} has {size}: the "
+                "dataset is labelled with another task than the one it was recorded for")
+
+
+def dataset_fingerprint(meta: dict) -> str | None:
+    """The identity of a dataset's content: the blake2b of the recorded checksums of its data files (the
+    ``*.memmap`` entries, not the layout files, whose key order may differ for the same data); None for a
+    dataset that records none. Datasets with the same fingerprint hold the same bytes in the same entries; one
+    re-recorded or replaced at the same path has another (training records it in the checkpoint, ``resume``
+    checks it).
+
+    Examples:
+        >>> files = {"action.memmap": "ab", "meta.json": "cd"}
+        >>> a = dataset_fingerprint({"checksums": {"algorithm": "blake2b", "files": files}})
+        >>> a == dataset_fingerprint({"checksums": {"algorithm": "blake2b", "files": {**files, "meta.json": "ef"}}})
+        True
+        >>> dataset_fingerprint({}) is None
+        True
+    """
+    recorded = meta.get("checksums")
+    files = recorded.get("files") if isinstance(recorded, dict) else None
+    if not isinstance(files, dict) or not files:
+        return None
+    data = {name: digest for name, digest in files.items() if name.endswith(".memmap")}
+    text = json.dumps([recorded.get("algorithm"), sorted(data.items())], separators=(",", ":"))
+    return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
+
+
+def verify_dataset(path: str | os.PathLike, *, checksums: bool = True, known_task: bool | None = None) -> dict:
+    """Check a dataset: its metadata (and its ``meta_checksum``), every storage file's size against its recorded
+    shape and dtype, the required entries, the episode count, the task's sizes (:func:`check_task`) and, with
+    ``checksums``, each file's recorded checksum.
+
+    ``known_task`` (default: ``checksums``): the task must be a registered one.
+
+    Returns ``{"path", "files", "bytes", "steps", "episodes", "task", "checksums", "meta"}`` (``checksums``:
+    ``"ok"``, ``"skipped"`` or ``"not recorded"`` for a dataset written before they were; ``meta``: ``"ok"``
+    or ``"not recorded"``); raises :class:`~sril_trl.errors.DataIntegrityError` (or
+    ``FileNotFoundError``/``ValueError`` for a folder that is not a complete dataset) naming the first bad file.
     """
     path = Path(path)
     meta = load_meta(path)
+    meta_status = _check_meta_checksum(path, meta)
     storage = path / STORAGE_DIR
     if not storage.is_dir():
         raise DataIntegrityError(f"{storage} is missing (the dataset's steps)")
@@ -270,6 +513,8 @@ def verify_dataset(path: str | os.PathLike, *, checksums: bool = True) -> dict:
     steps = nodes[0][1][0] if nodes[0][1] else 0
     if "total_steps" in meta and int(meta["total_steps"]) != steps:
         raise DataIntegrityError(f"{path / META_FILE} records {meta['total_steps']} steps, {storage} holds {steps}")
+    check_task(meta.get("task"), {key: shape for key, _, shape, _ in leaves}, str(path),
+               known=checksums if known_task is None else known_task)
     status = "skipped"
     if checksums:
         if "checksums" in meta:
@@ -278,7 +523,7 @@ def verify_dataset(path: str | os.PathLike, *, checksums: bool = True) -> dict:
         else:
             status = "not recorded"
     return {"path": str(path), "files": len(leaves), "bytes": n_bytes, "steps": steps,
-            "episodes": meta.get("episodes"), "checksums": status}
+            "episodes": meta.get("episodes"), "task": meta.get("task"), "checksums": status, "meta": meta_status}
 
 
 def _open_readonly(storage: Path, leaves, nodes) -> TensorDict:
@@ -296,8 +541,9 @@ def _open_readonly(storage: Path, leaves, nodes) -> TensorDict:
 def load_episodes(path: str | os.PathLike, *, verify: bool = False) -> TensorDictBase:
     """The dataset's flat steps, memory-mapped read-only (read in place, not copied; never written back).
 
-    Every storage file's size is checked against its recorded shape and dtype; ``verify=True`` also checks
-    the recorded checksums (:func:`verify_dataset`).
+    ``meta.json`` is checked against its ``meta_checksum``, every storage file's size against its recorded shape
+    and dtype, a known task's sizes against the data's (an unknown task name is logged as a warning);
+    ``verify=True`` also checks the recorded checksums and that the task is a known one (:func:`verify_dataset`).
     """
     path = Path(path)
     load_meta(path)

@@ -8,6 +8,11 @@ a second writer of the same ``out`` is refused. Resuming with fewer ``episodes``
 holds keeps the first ``episodes`` ones: the metadata (seeds, attempts, failed seeds, success rate) then
 describes the attempts up to the last kept episode only.
 
+A full disk stops the recording with a :class:`~sril_trl.errors.WriteError` naming the file: the episode
+being written is removed, the ones kept in ``<out>.partial/`` stay (the same command resumes once space is
+freed), the lock is released. Every file is allocated before it is written through a memory map, so a full
+disk is never a SIGBUS; temporary folders of ``out`` left by a killed run are removed when a run starts.
+
 Examples:
     >>> import tempfile, os
     >>> from sril_trl.data import load_meta, record_demos
@@ -30,8 +35,9 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from sril_trl import keys
-from sril_trl.data.demos import atomic_write_json, save_demos
-from sril_trl.data.lock import output_lock
+from sril_trl.data.demos import atomic_write_json, save_demos, write_error, write_memmap
+from sril_trl.data.lock import output_lock, remove_orphans
+from sril_trl.errors import WriteError
 
 __all__ = ["record_demos"]
 
@@ -92,10 +98,9 @@ def record_demos(
 
 def _record(task, episodes, out: Path, *, obs, cameras, image_size, seed, max_steps, max_attempts, overwrite,
             progress, gains) -> dict:
-    from sril_trl.envs import run_expert
-
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    remove_orphans(out, (".writing", ".old"), unowned_age=0)  # left by a killed run (this one holds the lock)
     config = _config(task, obs, cameras, image_size, seed, max_steps, gains)
     max_attempts = max_attempts or 2 * episodes + 10
     partial = out.with_name(out.name + ".partial")
@@ -110,39 +115,69 @@ def _record(task, episodes, out: Path, *, obs, cameras, image_size, seed, max_st
             )
         state = saved
         logger.info("resuming %s: %d episodes kept after %d attempts", out, len(state["kept_seeds"]), state["attempts"])
+    try:
+        return _record_episodes(task, episodes, out, partial, state, seed=seed, obs=obs, cameras=cameras,
+                                image_size=image_size, max_steps=max_steps, max_attempts=max_attempts,
+                                overwrite=overwrite, progress=progress, gains=gains)
+    except OSError as err:
+        failure = err if isinstance(err, WriteError) else write_error(err, partial, "nothing half-written was kept")
+        if failure is None:
+            raise
+        try:  # the episodes a resume finds
+            kept = len(json.loads(progress_file.read_text())["kept_seeds"])
+        except (OSError, ValueError, KeyError, TypeError):
+            kept = 0
+        raise WriteError(f"{failure}; {partial} keeps the {kept} episode(s) recorded so far: free some space and run "
+                         "the same command to resume") from None
+
+
+def _record_episodes(task, episodes, out: Path, partial: Path, state: dict, *, seed, obs, cameras, image_size,
+                     max_steps, max_attempts, overwrite, progress, gains) -> dict:
+    from sril_trl.envs import run_expert
+
+    progress_file = partial / PROGRESS_FILE
     partial.mkdir(parents=True, exist_ok=True)
     atomic_write_json(state, progress_file)
 
     bar = tqdm(total=episodes, initial=len(state["kept_seeds"]), desc=f"record {task}", disable=not progress)
-    while len(state["kept_seeds"]) < episodes:
-        if state["attempts"] >= max_attempts:
-            raise RuntimeError(
-                f"only {len(state['kept_seeds'])}/{episodes} successful demos of {task} after "
-                f"{state['attempts']} attempts; the expert is failing (see the log)"
+    try:
+        while len(state["kept_seeds"]) < episodes:
+            if state["attempts"] >= max_attempts:
+                raise RuntimeError(
+                    f"only {len(state['kept_seeds'])}/{episodes} successful demos of {task} after "
+                    f"{state['attempts']} attempts; the expert is failing (see the log)"
+                )
+            episode_seed = seed + state["attempts"]
+            index = len(state["kept_seeds"])
+            episode, success = run_expert(
+                task, episode_seed, obs=obs, cameras=cameras, image_size=image_size,
+                episode=index, max_steps=max_steps, gains=gains,
             )
-        episode_seed = seed + state["attempts"]
-        index = len(state["kept_seeds"])
-        episode, success = run_expert(
-            task, episode_seed, obs=obs, cameras=cameras, image_size=image_size,
-            episode=index, max_steps=max_steps, gains=gains,
-        )
-        state["attempts"] += 1
-        if success:
-            episode.pop(("next", "observation", "image"), None)
-            final = partial / f"ep_{index:05d}"
-            tmp = partial / f".ep_{index:05d}.tmp"
-            shutil.rmtree(tmp, ignore_errors=True)
-            shutil.rmtree(final, ignore_errors=True)
-            episode.memmap(tmp, num_threads=0)
-            os.replace(tmp, final)
-            state["kept_seeds"].append(episode_seed)
-            bar.update(1)
-        else:
-            state["failed_seeds"].append(episode_seed)
-            logger.info("%s seed %d: replay failed, discarded", task, episode_seed)
-        atomic_write_json(state, progress_file)
-        bar.set_postfix(success=f"{len(state['kept_seeds'])}/{state['attempts']}")
-    bar.close()
+            state["attempts"] += 1
+            if success:
+                episode.pop(("next", "observation", "image"), None)
+                final = partial / f"ep_{index:05d}"
+                tmp = partial / f".ep_{index:05d}.tmp"
+                shutil.rmtree(tmp, ignore_errors=True)
+                shutil.rmtree(final, ignore_errors=True)
+                try:
+                    write_memmap(episode, tmp)
+                    os.replace(tmp, final)
+                except BaseException as err:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                    failure = write_error(err, final, "the partial episode was removed", "episode")
+                    if failure is not None:
+                        raise failure from None
+                    raise
+                state["kept_seeds"].append(episode_seed)
+                bar.update(1)
+            else:
+                state["failed_seeds"].append(episode_seed)
+                logger.info("%s seed %d: replay failed, discarded", task, episode_seed)
+            atomic_write_json(state, progress_file)
+            bar.set_postfix(success=f"{len(state['kept_seeds'])}/{state['attempts']}")
+    finally:
+        bar.close()
 
     data = torch.cat(
         [TensorDict.load_memmap(partial / f"ep_{i:05d}").clone() for i in range(episodes)], 0
@@ -153,7 +188,7 @@ def _record(task, episodes, out: Path, *, obs, cameras, image_size, seed, max_st
                     partial, len(state["kept_seeds"]), episodes, episodes, kept)
     # the attempts up to the last kept episode (attempt j used seed + j)
     attempts = kept[-1] - seed + 1
-    meta = dict(config)
+    meta = dict(state["config"])
     meta.update(
         expert_success_rate=len(kept) / attempts,
         attempts=attempts,

@@ -10,6 +10,10 @@ The ranks of an evaluation that renders nothing (state observations, no video) a
 (they start in milliseconds, with the policy already in memory); one that renders is spawned (an EGL
 context does not survive a fork), which re-imports the libraries first (seconds).
 
+A worker that dies without an error (``kill -9``, the OOM killer) is one :class:`~sril_trl.errors.DistributedError`
+naming it, its seeds and how it ended (``worker 1 of 2 (25 episodes, seeds 100001, 100003, ..., 100049) was
+killed by SIGKILL; ...``); an error a worker raises is re-raised as it was.
+
 Examples:
     >>> from sril_trl.evaluation import evaluate
     >>> from sril_trl.modules import make_policy
@@ -27,7 +31,7 @@ import logging
 
 from sril_trl import distributed, launcher
 
-__all__ = ["evaluate_on_workers", "start_method_for"]
+__all__ = ["evaluate_on_workers", "start_method_for", "worker_seeds"]
 
 logger = logging.getLogger(__name__)
 
@@ -35,6 +39,26 @@ logger = logging.getLogger(__name__)
 def start_method_for(policy, video=None) -> str:
     """``"fork"`` when the evaluation renders nothing (a state policy without video), else ``"spawn"``."""
     return "fork" if policy.config.get("obs") == "state" and not video else "spawn"
+
+
+def worker_seeds(seed: int, episodes: int, worker: int, workers: int) -> list[int]:
+    """The seeds worker ``worker`` of ``workers`` runs (the episodes are dealt out round-robin).
+
+    Examples:
+        >>> worker_seeds(100_000, 5, 1, 2)
+        [100001, 100003]
+    """
+    return [seed + i for i in distributed.shard(range(episodes), rank=worker, world=workers)]
+
+
+def _seeds_text(seeds: list[int]) -> str:
+    """``"25 episodes, seeds 100001, 100003, ..., 100049"`` (every seed when there are few)."""
+    if not seeds:
+        return "no episodes"
+    if len(seeds) == 1:
+        return f"1 episode, seed {seeds[0]}"
+    shown = ", ".join(map(str, seeds)) if len(seeds) <= 4 else f"{seeds[0]}, {seeds[1]}, ..., {seeds[-1]}"
+    return f"{len(seeds)} episodes, seeds {shown}"
 
 
 def _evaluate_rank(policy, task: str, variant: str, kwargs: dict):
@@ -61,4 +85,11 @@ def evaluate_on_workers(workers: int, policy, task: str, variant: str, **kwargs)
     launcher.check_local_processes(workers, "cpu", "workers")
     method = start_method_for(policy, kwargs.get("video"))
     logger.debug("evaluating %s/%s on %d %sed workers", task, variant, workers, method)
-    return launcher.launch(_evaluate_rank, policy, task, variant, kwargs, nproc=workers, start_method=method)
+    try:
+        return launcher.launch(_evaluate_rank, policy, task, variant, kwargs, nproc=workers, start_method=method)
+    except launcher.RankDiedError as err:
+        seeds = worker_seeds(kwargs.get("seed", 100_000), kwargs.get("episodes", 50), err.rank, workers)
+        others = "the other worker was" if workers == 2 else "the other workers were"
+        raise distributed.DistributedError(
+            f"worker {err.rank} of {workers} ({_seeds_text(seeds)}) {err.how}; {others} stopped and no report was "
+            "written") from None

@@ -12,6 +12,11 @@ it) checked on load: a truncated, overwritten or bit-flipped file is an error na
 (:class:`~sril_trl.errors.DataIntegrityError`). Checkpoints written before the sidecars existed load with an
 info log. Files are read with ``torch.load(weights_only=True)`` only.
 
+A full disk while saving is a :class:`~sril_trl.errors.WriteError` naming the file (the temporary file is
+removed, the previous checkpoint kept); temporary files left by a killed writer are removed by the next save.
+Training records the identity of its dataset (``data_fingerprint``,
+:func:`~sril_trl.data.demos.dataset_fingerprint`) so that a resume can refuse another one.
+
 Examples:
     >>> import tempfile, torch
     >>> from sril_trl.modules import make_policy, load_policy, policy_checkpoint, save_checkpoint
@@ -24,10 +29,12 @@ Examples:
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
 import pickle
+import re
 from pathlib import Path
 
 import torch
@@ -74,16 +81,57 @@ def file_sha256(path: str | Path) -> str:
     return digest.hexdigest()
 
 
+class _RecordingWriter:
+    """A file's ``write``, remembering the ``OSError`` it raised (``torch.save`` turns it into a RuntimeError
+    such as ``unexpected pos 704 vs 598``)."""
+
+    def __init__(self, f) -> None:
+        self.f, self.error = f, None
+
+    def write(self, data) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as err:
+            self.error = err
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Temporary files ``.NAME.tmpPID`` of writers that are gone (killed while saving)."""
+    from sril_trl.data.lock import pid_alive
+
+    pattern = re.compile(rf"^\.{re.escape(path.name)}\.tmp(\d+)$")
+    for tmp in path.parent.glob(f".{path.name}.tmp*"):
+        match = pattern.match(tmp.name)
+        if match and int(match.group(1)) != os.getpid() and not pid_alive(int(match.group(1))):
+            logger.info("removing %s, left by an interrupted save", tmp)
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
 def _write_atomic(path: Path, write) -> None:
+    from sril_trl.data.demos import write_error
+
+    _remove_stale_temporaries(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    recorder = None
     try:
         with open(tmp, "wb") as f:
-            write(f)
+            recorder = _RecordingWriter(f)
+            write(recorder)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         tmp.unlink(missing_ok=True)
+        cause = recorder.error if recorder is not None and recorder.error is not None else err
+        failure = write_error(cause, path, "the partial file was removed" + (
+            f" and the previous {path.name} is kept" if path.exists() else ""))
+        if failure is not None:
+            raise failure from None
         raise
 
 
@@ -94,7 +142,12 @@ def save_checkpoint(checkpoint: dict, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_atomic(path, lambda f: torch.save(checkpoint, f))
     line = f"{file_sha256(path)}  {path.name}\n".encode()
-    _write_atomic(checksum_path(path), lambda f: f.write(line))
+    try:
+        _write_atomic(checksum_path(path), lambda f: f.write(line))
+    except BaseException:
+        # the previous sidecar does not describe the new file: without one it loads unverified, not "corrupted"
+        checksum_path(path).unlink(missing_ok=True)
+        raise
     return path
 
 

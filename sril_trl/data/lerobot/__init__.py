@@ -39,10 +39,19 @@ policies do not.
 An export carries this library's other entries (``eeft``, done flags, stages, the final ``next``
 observation, ``meta.json``) as extra columns and ``meta/sril_trl.json`` (``extras=True``), so that
 ``import_lerobot(export_lerobot(data))`` keeps every non-image value exactly and the images within the
-codec's loss; LeRobot readers ignore them. Images are stored for the root observation only (as
-:func:`~sril_trl.data.record_demos` does). A dataset recorded at another rate than 50 Hz
-(:data:`sril_trl.keys.DT`) is refused unless ``resample=True``: then state and action are linearly
-interpolated at 50 Hz per episode, the images (and integer or bool columns) take the nearest frame.
+codec's loss; LeRobot readers ignore the file. ``extras=False`` (``--plain``) keeps the standard features
+only, ``observation.environment_state`` among them. Images are stored for the root observation only (as
+:func:`~sril_trl.data.record_demos` does). The layout is LeRobot 0.4.x's: shape-[1] features as scalar
+columns, ``names`` lists, ``min``/``max``/``mean``/``std``/``count``/``q01``..``q99`` stats in
+``meta/stats.json`` and per episode (``stats/<feature>/<stat>`` in ``meta/episodes``), ``meta/tasks.parquet``
+indexed by the task text; the importer also reads older sril exports.
+
+On import, ``info.json``'s ``fps`` must be positive and finite and each episode's timestamps must agree
+with it; a dataset recorded at another rate than 50 Hz (:data:`sril_trl.keys.DT`) is refused unless
+``resample=True``: then state and action are linearly interpolated at 50 Hz per episode, the images (and
+integer or bool columns) take the nearest frame. The task defaults to the recorded one (an export's, or a
+known task's LeRobot instruction text); a contradicting ``task`` needs ``force_task=True``. The imported
+``meta.json`` records fresh checksums (``sril verify`` passes).
 
 TorchRL's :class:`~torchrl.data.datasets.LeRobotExperienceReplay` is not used to read: it always calls
 ``huggingface_hub.snapshot_download`` (no local folder path) and needs ``datasets`` and ``torchcodec``;

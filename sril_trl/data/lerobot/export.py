@@ -20,17 +20,22 @@ from sril_trl.data.lerobot.layout import (
     CHUNKS_SIZE,
     DATA_PATH,
     VIDEO_PATH,
+    EPISODES_PATH,
+    TASKS_PATH,
     SIDECAR,
     JOINT_NAMES,
     TASK_TEXT,
     _IMAGE,
+    _key,
     _column_of,
+    _column_stats,
     _leaves,
     _is_image,
     _tmp_sibling,
     _replace_dir,
     _check_out,
     _write_parquet,
+    _write_tasks,
     _VideoWriter,
 )
 
@@ -53,11 +58,19 @@ def export_lerobot(
     """Write ``data`` (a flat step tensordict, or a dataset folder) as the LeRobotDataset v3.0 folder ``out``.
 
     Returns ``meta/info.json``. ``task``: the sril task (default: the dataset's ``meta.json``); its
-    instruction text goes to ``meta/tasks.parquet``. ``extras=False`` writes the plain LeRobot ALOHA
-    features only (``observation.state``, ``action``, the cameras): no ``meta/sril_trl.json``, no extra
-    columns; importing that back derives what is missing, like for any LeRobot dataset. Videos are encoded
-    with ``codec`` (``"h264"``, or ``"libsvtav1"`` as LeRobot does) at quality ``crf``, keyframe every 2
-    frames; all episodes go to ``chunk-000/file-000`` (parquet and one mp4 per camera).
+    instruction text goes to ``meta/tasks.parquet``. ``extras=False`` writes standard LeRobot features only
+    (``observation.state``, ``action``, ``observation.environment_state`` (the object poses, which state
+    policies need), the cameras): no ``meta/sril_trl.json``, no extra columns; importing that back derives
+    what is missing, like for any LeRobot dataset. Videos are encoded with ``codec`` (``"h264"``, or
+    ``"libsvtav1"`` as LeRobot does) at quality ``crf``, keyframe every 2 frames; all episodes go to
+    ``chunk-000/file-000`` (parquet and one mp4 per camera).
+
+    The layout is LeRobot's (0.4.x): shape-[1] features are scalar columns, vector features fixed-size
+    lists, ``names`` a list (the joint names) or null; ``meta/stats.json`` and the ``stats/<feature>/<stat>``
+    columns of ``meta/episodes`` hold ``min``, ``max``, ``mean``, ``std``, ``count`` and the quantiles
+    ``q01``, ``q10``, ``q50``, ``q90``, ``q99`` of every feature (exact: numpy's linear rule; images per
+    channel in [0, 1], shape [3, 1, 1], from the frames before encoding); ``meta/tasks.parquet`` is indexed
+    by the task text.
     """
     out = Path(out)
     if not isinstance(data, TensorDictBase):
@@ -86,19 +99,14 @@ def export_lerobot(
     return info
 
 
+#: the columns whose 14 entries are the joints (names: JOINT_NAMES)
+_JOINT_COLUMNS = ("observation.state", "action", "observation.velocity", "observation.last_action", "action_qvel")
+
+
 def _feature(values: np.ndarray, column: str) -> dict:
     shape = list(values.shape[1:]) or [1]
-    names = None
-    if column in ("observation.state", "action", "observation.velocity", "observation.last_action", "action_qvel") \
-            and shape == [len(JOINT_NAMES)]:
-        names = {"motors": JOINT_NAMES}
+    names = list(JOINT_NAMES) if column in _JOINT_COLUMNS and shape == [len(JOINT_NAMES)] else None
     return {"dtype": str(values.dtype), "shape": shape, "names": names}
-
-
-def _stats(values: np.ndarray) -> dict:
-    x = values.reshape(len(values), -1).astype(np.float64)
-    return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
-            "std": x.std(0).tolist(), "count": [len(values)]}
 
 
 def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> dict:
@@ -114,6 +122,8 @@ def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> 
     all_leaves = _leaves(data)
     images = [k for k in all_leaves if k[:2] == (keys.OBSERVATION_KEY, _IMAGE)]
     sidecar: dict[str, Any] = {"format": "sril_trl.lerobot/1", "meta": meta, "columns": {}, "final": {}}
+    if not extras and _key(keys.ENV_STATE) in all_leaves:  # a standard LeRobot feature (state policies need it)
+        columns[_column_of(keys.ENV_STATE)] = data.get(keys.ENV_STATE).numpy()
     if extras:
         nxt_obs = ("next", keys.OBSERVATION_KEY)
         for key in all_leaves:
@@ -146,11 +156,16 @@ def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> 
     )
     _write_parquet(columns, root / DATA_PATH.format(chunk_index=0, file_index=0))
     features = {name: _feature(values, name) for name, values in columns.items()}
-    stats = {name: _stats(values) for name, values in columns.items() if values.dtype != np.bool_}
+    stats = {name: _column_stats(values) for name, values in columns.items()}
+    episode_stats: dict[str, list[dict]] = {
+        name: [_column_stats(values[s:s + k]) for s, k in zip(starts.tolist(), lengths)]
+        for name, values in columns.items()
+    }
+    task_text = TASK_TEXT.get(task, task or "")
 
     episodes: dict[str, Any] = {
         "episode_index": np.arange(len(lengths), dtype=np.int64),
-        "tasks": [[TASK_TEXT.get(task, task or "")] for _ in lengths],
+        "tasks": [[task_text] for _ in lengths],
         "length": np.asarray(lengths, dtype=np.int64),
         "data/chunk_index": np.zeros(len(lengths), dtype=np.int64),
         "data/file_index": np.zeros(len(lengths), dtype=np.int64),
@@ -166,8 +181,8 @@ def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> 
         writer = _VideoWriter(root / VIDEO_PATH.format(video_key=column, chunk_index=0, file_index=0),
                               fps, h, w, codec, crf)
         try:
-            for start, length in zip(starts.tolist(), lengths):
-                writer.write(value[start:start + length])
+            episode_stats[column] = [writer.write(value[start:start + length])
+                                     for start, length in zip(starts.tolist(), lengths)]
         finally:
             stats[column] = writer.close()
         features[column] = {
@@ -180,11 +195,15 @@ def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> 
         episodes[f"videos/{column}/file_index"] = np.zeros(len(lengths), dtype=np.int64)
         episodes[f"videos/{column}/from_timestamp"] = (starts / fps).astype(np.float64)
         episodes[f"videos/{column}/to_timestamp"] = ((starts + np.asarray(lengths)) / fps).astype(np.float64)
+    import pyarrow as pa
+
+    for column, per_episode in episode_stats.items():  # LeRobot's flatten_dict({"stats": ...}): stats/<feature>/<stat>
+        for stat in per_episode[0]:
+            episodes[f"stats/{column}/{stat}"] = pa.array([e[stat] for e in per_episode])
     episodes["meta/episodes/chunk_index"] = np.zeros(len(lengths), dtype=np.int64)
     episodes["meta/episodes/file_index"] = np.zeros(len(lengths), dtype=np.int64)
-    _write_parquet(episodes, root / "meta/episodes/chunk-000/file-000.parquet")
-    _write_parquet({"task": [TASK_TEXT.get(task, task or "")], "task_index": np.zeros(1, dtype=np.int64)},
-                   root / "meta/tasks.parquet", pandas_index="task")
+    _write_parquet(episodes, root / EPISODES_PATH.format(chunk_index=0, file_index=0))
+    _write_tasks([task_text], root / TASKS_PATH)
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot_type,
@@ -193,7 +212,7 @@ def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> 
         "total_tasks": 1,
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 500,
+        "video_files_size_in_mb": 200,
         "fps": fps,
         "splits": {"train": f"0:{len(lengths)}"},
         "data_path": DATA_PATH,

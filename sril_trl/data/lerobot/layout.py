@@ -27,8 +27,16 @@ CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+TASKS_PATH = "meta/tasks.parquet"
 SIDECAR = "meta/sril_trl.json"
 IMAGE_PREFIX = "observation.images."
+#: LeRobot's per-feature statistics (``lerobot.datasets.compute_stats``, 0.4.x): ``q01`` .. ``q99`` are the
+#: quantiles 0.01, 0.10, 0.50, 0.90, 0.99
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+STAT_KEYS = ("min", "max", "mean", "std", "count", *(f"q{round(q * 100):02d}" for q in QUANTILES))
+#: the index column pandas writes for an unnamed index (LeRobot's tasks.parquet is indexed by the task text)
+PANDAS_INDEX = "__index_level_0__"
 
 #: joint order of ``qpos``/``action`` (14): per arm 6 joints + gripper, left then right (gym-aloha names)
 JOINT_NAMES = [
@@ -116,10 +124,12 @@ def _check_out(out: Path, overwrite: bool) -> None:
 
 # ----------------------------------------------------------------------------------------- parquet I/O
 def _arrow_column(values: np.ndarray):
+    """[N, ...] -> an arrow column: scalars for [N] and [N, 1] (LeRobot reads every shape-[1] feature as a
+    scalar column), fixed-size lists otherwise."""
     import pyarrow as pa
 
     flat = pa.array(values.reshape(-1))
-    if values.ndim == 1:
+    if values.ndim == 1 or values.shape[1:] == (1,):
         return flat
     for size in reversed(values.shape[1:]):
         flat = pa.FixedSizeListArray.from_arrays(flat, size)
@@ -141,22 +151,113 @@ def _numpy_column(column) -> np.ndarray:
     return np.ascontiguousarray(values.reshape(n, *shape))
 
 
-def _write_parquet(columns: dict[str, Any], path: Path, pandas_index: str | None = None) -> None:
+def _write_parquet(columns: dict[str, Any], path: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     table = pa.table({name: (v if isinstance(v, (pa.Array, list)) else _arrow_column(v)) for name, v in columns.items()})
-    if pandas_index is not None:  # read back by pandas (LeRobot) with this column as the index
-        meta = {
-            "index_columns": [pandas_index], "column_indexes": [],
-            "columns": [{"name": name, "field_name": name, "pandas_type": "unicode" if name == pandas_index else "int64",
-                         "numpy_type": "object" if name == pandas_index else "int64", "metadata": None}
-                        for name in table.column_names],
-            "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.0",
-        }
-        table = table.replace_schema_metadata({b"pandas": json.dumps(meta).encode()})
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
+
+
+def _write_tasks(texts: Sequence[str], path: Path) -> None:
+    """``meta/tasks.parquet`` as LeRobot writes it (``pd.DataFrame({"task_index": ...}, index=texts).to_parquet``):
+    a ``task_index`` column and the task text as the unnamed pandas index, without needing pandas."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({"task_index": pa.array(np.arange(len(texts), dtype=np.int64)),
+                      PANDAS_INDEX: pa.array(list(texts), type=pa.string())})
+    meta = {
+        "index_columns": [PANDAS_INDEX],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                            "metadata": {"encoding": "UTF-8"}}],
+        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+                     "metadata": None},
+                    {"name": None, "field_name": PANDAS_INDEX, "pandas_type": "unicode", "numpy_type": "object",
+                     "metadata": None}],
+        "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.0",
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table.replace_schema_metadata({b"pandas": json.dumps(meta).encode()}), path)
+
+
+def _read_task_texts(root: Path) -> list[str]:
+    """The task texts of ``meta/tasks.parquet`` (LeRobot's index column, or an older sril export's ``task``
+    column) or of v2.1's ``meta/tasks.jsonl``, in task_index order; [] if neither is there."""
+    path = root / TASKS_PATH
+    if path.is_file():
+        table = _read_parquets([path])
+        name = next((c for c in ("task", PANDAS_INDEX) if c in table.column_names), None)
+        if name is None and table.schema.metadata and b"pandas" in table.schema.metadata:
+            index = json.loads(table.schema.metadata[b"pandas"]).get("index_columns") or []
+            name = next((c for c in index if isinstance(c, str) and c in table.column_names), None)
+        if name is None:
+            return []
+        rows = table.to_pylist()
+        rows.sort(key=lambda r: r.get("task_index", 0))
+        return [str(r[name]) for r in rows]
+    path = root / "meta" / "tasks.jsonl"
+    if path.is_file():
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        return [str(r["task"]) for r in sorted(rows, key=lambda r: r.get("task_index", 0))]
+    return []
+
+
+# ---------------------------------------------------------------------------------------------- stats
+def _quantiles_of_sorted(x: np.ndarray) -> list[np.ndarray]:
+    """numpy's default ("linear") quantiles of ``x`` sorted along axis 0."""
+    n = len(x)
+    out = []
+    for q in QUANTILES:
+        h = (n - 1) * q
+        lo = int(np.floor(h))
+        hi = min(lo + 1, n - 1)
+        out.append(x[lo] + (h - lo) * (x[hi] - x[lo]))
+    return out
+
+
+def _column_stats(values: np.ndarray) -> dict:
+    """LeRobot's stats of a per-frame feature ``values`` [N, ...]: ``min``/``max`` (the column's dtype), ``mean``,
+    ``std`` (population), ``q01`` .. ``q99`` (exact, numpy's linear rule) per element, each of the feature's
+    shape (``[1]`` for a scalar), and ``count`` ``[N]``."""
+    n = len(values)
+    shape = values.shape[1:] or (1,)
+    x = values.reshape(n, -1)
+    f = x.astype(np.float64)
+    stats = {"min": x.min(0).reshape(shape).tolist(), "max": x.max(0).reshape(shape).tolist(),
+             "mean": f.mean(0).reshape(shape).tolist(), "std": f.std(0).reshape(shape).tolist(), "count": [n]}
+    for key, value in zip(STAT_KEYS[5:], _quantiles_of_sorted(np.sort(f, axis=0))):
+        stats[key] = value.reshape(shape).tolist()
+    return stats
+
+
+def _histogram_stats(hist: np.ndarray, frames: int) -> dict:
+    """LeRobot's image stats (per channel, values in [0, 1], shape [3, 1, 1]) from per-channel histograms
+    ``hist`` [3, 256] of uint8 pixels: exact (a uint8 histogram loses nothing)."""
+    values = np.arange(256, dtype=np.float64)
+    n = hist.sum(1)
+    mean = (hist * values).sum(1) / n
+    std = np.sqrt(np.maximum((hist * values ** 2).sum(1) / n - mean ** 2, 0.0))
+    cum = np.cumsum(hist, 1)
+
+    def order_stat(c, k):  # the k-th smallest pixel (0-based) of channel c
+        return float(np.searchsorted(cum[c], k, side="right"))
+
+    def c3(v):
+        return [[[float(x) / 255.0]] for x in v]
+
+    stats = {"min": c3([np.nonzero(h)[0][0] for h in hist]), "max": c3([np.nonzero(h)[0][-1] for h in hist]),
+             "mean": c3(mean), "std": c3(std), "count": [int(frames)]}
+    for key, q in zip(STAT_KEYS[5:], QUANTILES):
+        row = []
+        for c in range(3):
+            h = (n[c] - 1) * q
+            lo = int(np.floor(h))
+            a, b = order_stat(c, lo), order_stat(c, min(lo + 1, n[c] - 1))
+            row.append(a + (h - lo) * (b - a))
+        stats[key] = c3(row)
+    return stats
 
 
 def _read_parquets(files: Sequence[Path]):
@@ -169,7 +270,8 @@ def _read_parquets(files: Sequence[Path]):
 
 # ------------------------------------------------------------------------------------------- video I/O
 class _VideoWriter:
-    """Frames [3, H, W] uint8 -> one mp4 (PyAV), with per-channel stats of the frames in [0, 1]."""
+    """Frames [3, H, W] uint8 -> one mp4 (PyAV), with LeRobot's per-channel stats of the frames in [0, 1]:
+    :meth:`write` returns those of the frames it was given (an episode), :meth:`close` those of all."""
 
     def __init__(self, path: Path, fps: int, height: int, width: int, codec: str, crf: int):
         import av
@@ -183,39 +285,29 @@ class _VideoWriter:
         self.time_base = Fraction(1, fps)
         self.stream.options = {"crf": str(crf), "g": "2"}
         self.frames = 0
-        self._sum = np.zeros(3)
-        self._sq = np.zeros(3)
-        self._min = np.full(3, np.inf)
-        self._max = np.full(3, -np.inf)
+        self._hist = np.zeros((3, 256), dtype=np.int64)
 
-    def write(self, frames: torch.Tensor) -> None:
+    def write(self, frames: torch.Tensor) -> dict:
         import av
 
+        hist = np.zeros((3, 256), dtype=np.int64)
         for frame in frames.numpy():
-            x = frame.reshape(3, -1) / 255.0
-            self._sum += x.mean(1)
-            self._sq += (x ** 2).mean(1)
-            self._min = np.minimum(self._min, x.min(1))
-            self._max = np.maximum(self._max, x.max(1))
+            for c in range(3):
+                hist[c] += np.bincount(frame[c].reshape(-1), minlength=256)
             video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame.transpose(1, 2, 0)), format="rgb24")
             video_frame.pts = self.frames
             video_frame.time_base = self.time_base
             for packet in self.stream.encode(video_frame):
                 self.container.mux(packet)
             self.frames += 1
+        self._hist += hist
+        return _histogram_stats(hist, len(frames))
 
     def close(self) -> dict:
         for packet in self.stream.encode():
             self.container.mux(packet)
         self.container.close()
-        n = max(1, self.frames)
-        mean = self._sum / n
-        std = np.sqrt(np.maximum(self._sq / n - mean ** 2, 0.0))
-
-        def c(v):
-            return [[[float(x)]] for x in v]  # LeRobot's image stats shape [3, 1, 1]
-
-        return {"min": c(self._min), "max": c(self._max), "mean": c(mean), "std": c(std), "count": [self.frames]}
+        return _histogram_stats(self._hist, self.frames)
 
 
 def _decode_into(path: Path, requests: list[tuple[float, int]], out: torch.Tensor, fps: float) -> None:

@@ -14,13 +14,24 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from sril_trl import keys
-from sril_trl.data.demos import FORMAT, META_FILE, STORAGE_DIR, atomic_write_json, episode_lengths
+from sril_trl.data.demos import (
+    CHECKSUM_ALGORITHM,
+    FORMAT,
+    META_CHECKSUM,
+    META_FILE,
+    STORAGE_DIR,
+    atomic_write_json,
+    episode_lengths,
+    file_checksums,
+    meta_checksum,
+)
 from sril_trl.data.lerobot.layout import (
     LEROBOT_FPS,
     CHUNKS_SIZE,
     SIDECAR,
     IMAGE_PREFIX,
     JOINT_NAMES,
+    TASK_TEXT,
     _COLUMN_KEY,
     _STANDARD,
     _REPO_ID,
@@ -31,6 +42,7 @@ from sril_trl.data.lerobot.layout import (
     _check_out,
     _numpy_column,
     _read_parquets,
+    _read_task_texts,
     _decode_into,
 )
 
@@ -52,7 +64,55 @@ def _open(path: str | os.PathLike) -> tuple[Path, dict]:
     version = str(info.get("codebase_version", ""))
     if version not in ("v3.0", "v2.1"):
         raise ValueError(f"{root}: LeRobot codebase_version {version or '?'} is not supported (v3.0, v2.1)")
+    raw = info.get("fps")
+    try:
+        fps = float(raw) if not isinstance(raw, bool) else math.nan
+    except (TypeError, ValueError):
+        fps = math.nan
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"{root / 'meta' / 'info.json'}: fps must be a positive, finite number of frames per "
+                         f"second, got {json.dumps(raw)}")
     return root, info
+
+
+#: a dataset's timestamps and its declared fps agree when the median frame interval is within this fraction of 1/fps
+FPS_RTOL = 0.01
+
+
+def _check_timestamps(root: Path, episode: int, t: np.ndarray, fps: float) -> None:
+    """The frames of ``episode`` must go forward in time, at the rate info.json declares (median interval
+    within :data:`FPS_RTOL`): a wrong ``fps`` is refused, not silently replaced by the timestamps'."""
+    dt = np.diff(t)
+    if not np.all(np.isfinite(t)) or (dt <= 0).any():
+        bad = int(np.nonzero(~np.isfinite(t[1:]) | ~(dt > 0))[0][0]) + 1
+        raise ValueError(f"{root}: episode {episode}'s timestamps do not increase (frame {bad}: {t[bad - 1]:g} s "
+                         f"then {t[bad]:g} s)")
+    median = float(np.median(dt))
+    if abs(median * fps - 1.0) > FPS_RTOL:
+        raise ValueError(f"{root}: episode {episode}'s timestamps are {median:g} s apart ({1.0 / median:.4g} Hz) but "
+                         f"meta/info.json declares fps {fps:g} ({1.0 / fps:g} s); they must agree (fix the fps or "
+                         "the timestamps)")
+
+
+def _recorded_tasks(sidecar: dict | None, texts: list[str]) -> set[str]:
+    """The sril task(s) a dataset says it holds: an export's ``meta/sril_trl.json``, else the known tasks
+    whose LeRobot instruction text (:data:`~sril_trl.data.lerobot.layout.TASK_TEXT`) or name (what an export
+    of a task without one writes) the dataset's tasks are."""
+    if sidecar and (sidecar.get("meta") or {}).get("task"):
+        return {str(sidecar["meta"]["task"])}
+    from sril_trl.envs import get_task
+
+    by_text = {text: name for name, text in TASK_TEXT.items()}
+    out = set()
+    for text in texts:
+        if text in by_text:
+            out.add(by_text[text])
+            continue
+        try:
+            out.add(get_task(text).name)
+        except ValueError:
+            pass
+    return out
 
 
 def _episode_rows(root: Path, info: dict) -> dict[int, dict]:
@@ -102,7 +162,7 @@ def _nearest(times: np.ndarray, source_t: np.ndarray) -> np.ndarray:
     return np.where(times - left <= right - times, idx - 1, idx)
 
 
-def _plan(path, *, task, resample):
+def _plan(path, *, task, resample, force_task=False):
     """Everything but the pixels: (non-image step tensordict, meta, image plan)."""
     root, info = _open(path)
     features = info.get("features", {})
@@ -111,7 +171,17 @@ def _plan(path, *, task, resample):
             raise KeyError(f"{root} lacks the feature {column!r} ({what}); it has {sorted(features)}")
     sidecar = json.loads((root / SIDECAR).read_text()) if (root / SIDECAR).exists() else None
     source_meta = dict(sidecar["meta"]) if sidecar else {}
-    task = task or source_meta.get("task")
+    for stale in ("checksums", META_CHECKSUM):  # of the source's files and metadata: the import writes its own
+        source_meta.pop(stale, None)
+    rows = _episode_rows(root, info)
+    texts = [*_read_task_texts(root), *(t for r in rows.values() for t in (r.get("tasks") or []))]
+    texts = list(dict.fromkeys(texts))  # each once, in order
+    recorded = _recorded_tasks(sidecar, texts)
+    if task and recorded and task not in recorded and not force_task:
+        raise ValueError(f"{root} records the task {' / '.join(sorted(recorded))}, not {task}; pass "
+                         f"force_task=True (--force-task) to import it as {task} anyway")
+    if not task and len(recorded) == 1:
+        task = next(iter(recorded))
     if not task:
         raise ValueError(f"{root} does not say which sril task it holds; pass task= (--task), e.g. transfer_cube")
     from sril_trl.envs import get_task
@@ -146,7 +216,10 @@ def _plan(path, *, task, resample):
     image_columns = [c for c, f in features.items() if f.get("dtype") == "image"]
     if image_columns:
         raise ValueError(f"{root}: image features stored in parquet ({image_columns}) are not supported, only mp4 videos")
-    rows = _episode_rows(root, info)
+    env_column = "observation.environment_state"
+    if env_column in cols and cols[env_column].shape[1:] != (env_state_dim,):
+        raise ValueError(f"{root}: {env_column!r} has shape {list(cols[env_column].shape[1:])}; the object state "
+                         f"of {task} is [{env_state_dim}] (is the dataset of another task?)")
     extra = [c for c in cols if c not in _STANDARD and c not in ("observation.state", "action")]
     if not sidecar:  # a foreign dataset: keep only the columns we know, and numeric ones
         extra = [c for c in extra if c in _COLUMN_KEY and cols[c].dtype != np.bool_]
@@ -162,6 +235,7 @@ def _plan(path, *, task, resample):
             raise ValueError(f"{root}: episode {int(episode)} has {len(sel)} frame(s); at least 2 are needed")
         lengths_src.append(len(sel))
         t_src = cols["timestamp"][sel].reshape(-1).astype(np.float64)
+        _check_timestamps(root, int(episode), t_src, fps)
         values = {c: cols[c][sel] for c in ("observation.state", "action", *extra)}
         times = _resample_times(t_src) if resampling else t_src
         if resampling:
@@ -259,7 +333,7 @@ def _plan(path, *, task, resample):
             "robot_type": info.get("robot_type"),
             "resampled": resampling,
             "source_episode_lengths": lengths_src,
-            "tasks": sorted({t for r in rows.values() for t in (r.get("tasks") or [])}),
+            "tasks": sorted(texts),
         },
     )
     meta.setdefault("control", "joint")
@@ -275,6 +349,9 @@ def _plan(path, *, task, resample):
         notes.append(f"derived at {LEROBOT_FPS} Hz: " + ", ".join(sorted(derived)))
     if resampling:
         notes.append(f"resampled from {fps:g} Hz to {LEROBOT_FPS} Hz (state/action linear, images nearest frame)")
+    if recorded and task not in recorded:
+        meta["lerobot"]["recorded_task"] = " / ".join(sorted(recorded))
+        notes.append(f"imported as {task} although the dataset records {' / '.join(sorted(recorded))} (force_task)")
     if notes:
         meta["lerobot"]["notes"] = notes
     return root, data, meta, {c: (plans, shapes[c]) for c in video_columns}
@@ -300,7 +377,9 @@ def _with_image_slots(data: TensorDictBase, images: dict) -> TensorDict:
     return template
 
 
-def read_lerobot(path: str | os.PathLike, *, task: str | None = None, resample: bool = False) -> tuple[TensorDict, dict]:
+def read_lerobot(
+    path: str | os.PathLike, *, task: str | None = None, resample: bool = False, force_task: bool = False
+) -> tuple[TensorDict, dict]:
     """A LeRobotDataset folder as ``(flat step tensordict, meta)`` in memory (see :func:`import_lerobot`).
 
     Examples:
@@ -310,7 +389,7 @@ def read_lerobot(path: str | os.PathLike, *, task: str | None = None, resample: 
         ...
         ValueError: 'lerobot/aloha_sim_transfer_cube_human' is not a local folder; sril_trl never downloads: clone the dataset and pass its path
     """
-    root, data, meta, images = _plan(path, task=task, resample=resample)
+    root, data, meta, images = _plan(path, task=task, resample=resample, force_task=force_task)
     if images:
         data = _with_image_slots(data, images)
         for column in images:
@@ -326,19 +405,24 @@ def import_lerobot(
     *,
     task: str | None = None,
     resample: bool = False,
+    force_task: bool = False,
     overwrite: bool = False,
 ) -> dict:
     """Import the local LeRobotDataset folder ``path`` (v3.0 or v2.1) as the sril dataset ``out``.
 
-    ``task``: the sril task the demos are of (``transfer_cube``, ...; default: what an export of this
-    library recorded). ``resample``: accept a dataset recorded at another rate than 50 Hz and resample it
-    (else refused). Frames are decoded from the mp4s straight into the output's memory-mapped storage (a
-    480x640 ALOHA set does not have to fit in RAM); the folder appears at ``out`` only when complete.
+    ``task``: the sril task the demos are of (``transfer_cube``, ...; default: what the dataset records: an
+    export's ``meta/sril_trl.json``, or a task whose LeRobot instruction text it carries). A ``task`` that
+    contradicts the recorded one is refused unless ``force_task=True``. ``resample``: accept a dataset
+    recorded at another rate than 50 Hz and resample it (else refused). ``info.json``'s ``fps`` must be
+    positive and finite and every episode's timestamps must agree with it (median interval within 1%), with
+    or without ``resample``. The written ``meta.json`` records fresh checksums of the storage files (``sril
+    verify`` checks them). Frames are decoded from the mp4s straight into the output's memory-mapped storage
+    (a 480x640 ALOHA set does not have to fit in RAM); the folder appears at ``out`` only when complete.
     Returns the ``meta.json`` written. ``path`` must be a local folder: a hub repo id is refused, nothing
     is ever downloaded.
     """
     out = Path(out)
-    root, data, meta, images = _plan(path, task=task, resample=resample)
+    root, data, meta, images = _plan(path, task=task, resample=resample, force_task=force_task)
     _check_out(out, overwrite)
     tmp = _tmp_sibling(out, "writing")
     tmp.mkdir()
@@ -349,7 +433,10 @@ def import_lerobot(
         _fill_images(storage, images, meta["lerobot"]["fps"])
         lengths = episode_lengths(data)
         meta.update(format=FORMAT, episodes=len(lengths), episode_lengths=lengths, total_steps=int(data.shape[0]),
-                    saved_at=time.strftime("%Y-%m-%dT%H:%M:%S"), complete=True)
+                    saved_at=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    checksums={"algorithm": CHECKSUM_ALGORITHM, "files": file_checksums(tmp / STORAGE_DIR)},
+                    complete=True)
+        meta[META_CHECKSUM] = meta_checksum(meta)
         atomic_write_json(meta, tmp / META_FILE)
         _replace_dir(tmp, out)
     except BaseException:
