@@ -1,8 +1,11 @@
-"""The README's fast-execution tables from a ``sril bench`` summary: per task, every row with its stage
-columns pooled over training seeds, the success's 95% Wilson interval, the per-seed success, steps, robot
-time against ACT (TE) on the stock servos, policy calls and the ``sril``-mode rows' COT per seed.
+"""The README's fast-execution tables from ``sril bench`` summaries: per task, every row with what its
+checkpoint was trained on, its stage columns pooled over training seeds, the success's 95% Wilson interval,
+the per-seed success, steps, robot time against ACT (TE) on the stock servos, policy calls and the
+``sril``-mode rows' COT per seed. Several summaries are laid side by side (their rows in the order given;
+a row key that two summaries share is taken from the first).
 
     python benchmarks/fast_table.py benchmarks/results/fast_actnet/summary.json
+    python benchmarks/fast_table.py benchmarks/results/fast_actnet/summary.json benchmarks/results/recorded/summary.json
 """
 from __future__ import annotations
 
@@ -19,15 +22,43 @@ def _mean(values):
     return sum(values) / len(values) if values else None
 
 
+def trained_on(row: dict) -> str:
+    """What a row's checkpoint was trained on, e.g. "stride3 recorded (stock)", "stride3 re-simulated (high)"."""
+    if row.get("downsample", "none") == "none":
+        return f"raw demos ({row.get('train_gains', 'stock')})"
+    data = {"recorded": "recorded", "resimulated": "re-simulated"}[row["train_data"]]
+    return f"{row['downsample']} {data} ({row['train_gains']})"
+
+
+def load_rows(paths) -> list[dict]:
+    """The rows of the summaries at ``paths``; rows of summaries older than the ``train_data`` fields get them
+    from their bench's config (re-simulated demos are trained on the servos they run on)."""
+    rows, seen = [], set()
+    for path in paths:
+        summary = json.loads(Path(path).read_text())
+        resimulated = bool(summary.get("config", {}).get("resimulate"))
+        for row in summary["rows"]:
+            row = dict(row)
+            if "train_data" not in row:
+                accelerated = row.get("downsample", "none") != "none"
+                row["train_data"] = ("resimulated" if resimulated else "recorded") if accelerated else "raw"
+                row["train_gains"] = row["gains"] if row["train_data"] == "resimulated" else "stock"
+            key = (row["task"], *row_key(row), row["train_seed"])
+            if key not in seen:
+                seen.add(key)
+                rows.append(row)
+    return rows
+
+
 def task_table(rows: list[dict], task: str) -> str:
     rows = [r for r in rows if r["task"] == task]
     keys = list(dict.fromkeys(row_key(r) for r in rows))
     ref = (pooled_cells(rows, task, ("act_te", "none", "stock")) or {}).get("robot_time_s")
     first, second = rows[0]["stage_rates"]
     lines = [f"**{task}**", "",
-             f"| row | {first} | {second} (success) | 95% CI | per seed | steps | robot time | vs ACT (TE, stock) "
-             "| policy calls | COT |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             f"| row | trained on | {first} | {second} (success) | 95% CI | per seed | steps | robot time "
+             "| vs ACT (TE, stock) | policy calls | COT |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for key in keys:
         picked = sorted((r for r in rows if row_key(r) == key), key=lambda r: r["train_seed"])
         cell = pooled_cells(picked, task, key)
@@ -37,7 +68,7 @@ def task_table(rows: list[dict], task: str) -> str:
         per_seed = "/".join(f"{100 * r['success_rate']:.0f}" for r in picked)
         cot = "/".join(f"{r['offload']['cot']:g}" for r in picked) if picked[0]["offload"].get("mode") == "sril" else "-"
         lines.append(
-            f"| {row_name(key, keys)} | {100 * cell['rates'][first]:.0f}% | {100 * cell['rates'][second]:.0f}% | "
+            f"| {row_name(key, keys)} | {trained_on(picked[0])} | {100 * cell['rates'][first]:.0f}% | {100 * cell['rates'][second]:.0f}% | "
             f"{100 * low:.0f}-{100 * high:.0f}% | {per_seed} | "
             f"{'-' if steps is None else f'{steps:.0f}'} | {'-' if robot is None else f'{robot:.2f} s'} | "
             f"{'-' if robot is None or ref is None else f'{robot / ref:.2f}x'} | "
@@ -47,9 +78,9 @@ def task_table(rows: list[dict], task: str) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("summary", type=Path)
+    parser.add_argument("summary", type=Path, nargs="+")
     args = parser.parse_args()
-    rows = json.loads(args.summary.read_text())["rows"]
+    rows = load_rows(args.summary)
     print("\n\n".join(task_table(rows, t) for t in dict.fromkeys(r["task"] for r in rows)))
 
 

@@ -379,6 +379,9 @@ def _train(cfg: TrainConfig) -> Path:
     if resumed is not None:
         _check_resume_data(cfg, resumed, ckpt_path, data_dir, fingerprint)
     gains = ServoGains.resolve(cfg.gains if cfg.gains is not None else meta.get("gains"))
+    # what the observations are: recorded on the dataset's servos, or the simulator's replay on them
+    train_data = dict(meta.get("observations") or {
+        "source": "recorded", "servos": ServoGains.resolve(meta.get("gains")).name})
 
     train_idx, val_idx = split_episodes(flat, cfg.val_episodes, cfg.seed)
     seg, seg_last = episode_segments(flat)
@@ -441,7 +444,7 @@ def _train(cfg: TrainConfig) -> Path:
     def checkpoint(path: Path, resumable: bool = True) -> None:
         """Rank 0 writes; a resumable checkpoint is collective (every rank's RNG streams, replica check)."""
         extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir,
-                     data_fingerprint=fingerprint, gains=gains.to_dict())
+                     data_fingerprint=fingerprint, gains=gains.to_dict(), train_data=train_data)
         if resumable:
             rng = {"sampler": gen.get_state(), "torch": torch.get_rng_state()}
             if world > 1:

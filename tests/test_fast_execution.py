@@ -289,6 +289,8 @@ def test_bench_rows_by_acceleration_and_servos(tmp_path):
     assert calibration["gains"]["arm"] == 3.0 and summary["rows"][-1]["offload"]["cot"] == calibration["cot"]
     evals = tmp_path / "results" / "fast" / "evals" / "transfer_cube"
     assert json.loads((evals / "act_te_high_s0.json").read_text())["gains"]["name"] == "high"
+    assert json.loads((evals / "sril_stride2_high_s0.json").read_text())["train_data"] == {
+        "source": "resimulated", "servos": "high"}
     table = markdown_table(summary)
     assert "| SRIL [stride2, high] |" in table and "| ACT [stock] |" in table
     assert row_name(("sril", "stride3", "high"), [("sril", "spam", "stock")]) == "SRIL [stride3, high]"
@@ -326,7 +328,8 @@ def test_bench_rows_on_recorded_demos_run_one_checkpoint_on_every_servo_setting(
     assert sorted(p.name for p in evals.iterdir()) == ["act_te_high_s0.json", "act_te_s0.json",
                                                        "sril_act_stride2_stock_on-high_s0.json",
                                                        "sril_act_stride2_stock_s0.json"]
-    assert json.loads((evals / "sril_act_stride2_stock_on-high_s0.json").read_text())["gains"]["name"] == "high"
+    report = json.loads((evals / "sril_act_stride2_stock_on-high_s0.json").read_text())
+    assert report["gains"]["name"] == "high" and report["train_data"] == {"source": "recorded", "servos": "stock"}
     meta = json.loads((tmp_path / "cache" / "rec" / "data" / "transfer_cube_stride2_stock" / "meta.json").read_text())
     assert meta["observations"] == {"source": "recorded", "servos": "stock"}
     assert "| SRIL (ACT net) [stride2 recorded, high] |" in markdown_table(summary)

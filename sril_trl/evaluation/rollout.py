@@ -166,7 +166,9 @@ def evaluate(
     ``offload_kwargs`` go to :class:`SRILOffload`, e.g. ``delay=4, execution="async"`` (an inference delay,
     :mod:`sril_trl.transforms.latency`; ``delay="measured"`` warms the policy up with one call first).
 
-    Returns ``{"task", "variant", "offload", "policy", "gains", "episodes": [per-episode dicts], "summary"}``;
+    Returns ``{"task", "variant", "offload", "policy", "gains" (the servos run on), "train_data" (the servos of
+    the training observations and whether they were recorded or re-simulated, from the checkpoint), "episodes":
+    [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
     episode as MP4/GIF (rendered from the ``top`` camera; offloaded steps repeat the last frame).
 
@@ -227,6 +229,8 @@ def evaluate(
         "offload": offload,
         "policy": {k: policy.config[k] for k in REPORTED_POLICY_CONFIG if k in policy.config},
         "gains": {"name": gains.name, **gains.to_dict()},
+        # the servos its training observations come from, and whether recorded or re-simulated on them
+        "train_data": getattr(policy, "train_data", None),
         "feedforward": feedforward,
         "seeds": [seed, seed + episodes - 1],
         "episodes": [r.to_dict() for r in results],

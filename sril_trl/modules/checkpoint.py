@@ -217,4 +217,6 @@ def load_policy(path: str | Path, *, task: str | None = None, map_location="cpu"
     policy.load_state_dict(checkpoint["state_dict"])
     # the servos of its training data (see sril_trl.envs.control); None: stock (older checkpoints)
     policy.gains = checkpoint.get("gains")
+    # {"source": "recorded" | "resimulated", "servos": name} of its training observations; None: older checkpoints
+    policy.train_data = checkpoint.get("train_data")
     return policy.to(map_location).eval()
