@@ -43,7 +43,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
 from tensordict import TensorDict
@@ -94,6 +94,9 @@ class TrainConfig:
         val_episodes: episodes held out for validation (0: none); val_samples: at most this many
             fixed validation start steps (evenly spaced).
         eval_every, ckpt_every, log_every: periods in steps.
+        save_at: steps at which a copy of the weights is kept as its own run folder, ``RUN/steps/<step>``
+            (``checkpoint.pt`` + ``config.json``, loadable by ``load_policy`` and ``sril eval --run``): the
+            points of a learning curve from one training. Each must be in ``1..steps``.
         task: the task name saved in the checkpoint (default: the dataset's meta.json).
         gains: the servos the policy is meant to run on, saved in the checkpoint (a preset name or a
             mapping, :class:`~sril_trl.envs.control.ServoGains`; default: the dataset's ``"gains"``, i.e. the
@@ -126,6 +129,7 @@ class TrainConfig:
     eval_every: int = 200
     ckpt_every: int = 500
     log_every: int = 20
+    save_at: Sequence[int] = ()
     seed: int = 0
     task: str | None = None
     gains: Any = None
@@ -154,6 +158,7 @@ class TrainConfig:
         elif d["data"] is not None:
             d["data"] = str(d["data"])
         d["policy"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["policy"].items()}
+        d["save_at"] = [int(x) for x in d["save_at"]]
         if isinstance(d["gains"], ServoGains):
             d["gains"] = d["gains"].to_dict()
         return d
@@ -323,6 +328,10 @@ def _train(cfg: TrainConfig) -> Path:
     for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "val_samples"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    bad = [x for x in cfg.save_at if isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= cfg.steps]
+    if bad:
+        raise ValueError(f"save_at: every step must be an int in 1..steps={cfg.steps}, got {bad}")
+    save_at = set(cfg.save_at)
     out = Path(cfg.out)
     ckpt_path = out / CHECKPOINT_NAME
     world, rank = distributed.world_size(), distributed.rank()
@@ -517,6 +526,10 @@ def _train(cfg: TrainConfig) -> Path:
             checkpoint(ckpt_path)
             if main:
                 atomic_write_json(log, out / "log.json")
+        if step in save_at:  # a learning-curve point: its own run folder, weights only
+            checkpoint(out / "steps" / str(step) / CHECKPOINT_NAME, resumable=False)
+            if main:
+                atomic_write_json(cfg.to_json(), out / "steps" / str(step) / "config.json")
     bar.close()
     if main and resumed is not None and int(resumed["step"]) >= cfg.steps:
         logger.info("checkpoint already at step %d >= steps=%d, nothing to do", step, cfg.steps)

@@ -106,6 +106,19 @@ def test_resume_continues_from_the_saved_step(data, tmp_path):
     assert [e["step"] for e in log["val"]] == [0, 3, 6]
 
 
+def test_save_at_keeps_learning_curve_points_from_one_training(data, tmp_path):
+    train(config(data, tmp_path / "curve", preset="act", save_at=[2, 5]))
+    assert sorted(p.name for p in (tmp_path / "curve" / "steps").iterdir()) == ["2", "5"]
+    point = tmp_path / "curve" / "steps" / "5"
+    assert load_checkpoint(point)["step"] == 5 and "optimizer" not in load_checkpoint(point)
+    assert json.loads((point / "config.json").read_text())["save_at"] == [2, 5]
+    train(config(data, tmp_path / "five", preset="act", steps=5))  # the same weights as a 5-step training
+    a, b = load_policy(point).state_dict(), load_policy(tmp_path / "five").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ValueError, match=r"^save_at: every step must be an int in 1..steps=6, got \[0, 7\]$"):
+        train(config(data, tmp_path / "bad", save_at=[0, 3, 7]))
+
+
 def test_clear_errors(data, tmp_path):
     with pytest.raises(ValueError, match="no.*image|has none"):
         train(config(data, tmp_path / "a", obs="pixels"))
@@ -132,8 +145,8 @@ def test_cli_trains_from_a_dataset_dir_and_resumes(tmp_path):
     ckpt = load_checkpoint(run)
     assert ckpt["task"] == "transfer_cube" and ckpt["data_dir"] == str(demos) and ckpt["step"] == 2
     assert ckpt["config"]["image_size"] == [24, 32] and ckpt["config"]["obs"] == "pixels"
-    assert main(["train", "--out", str(run), "--resume", "--steps", "3", "--no-progress"]) == 0
-    assert load_checkpoint(run)["step"] == 3
+    assert main(["train", "--out", str(run), "--resume", "--steps", "3", "--save-at", "3", "--no-progress"]) == 0
+    assert load_checkpoint(run)["step"] == 3 and load_checkpoint(run / "steps" / "3")["step"] == 3
     assert main(["train", "--data", str(demos), "--out", str(run), "--steps", "3", "--no-progress"]) == 2
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from sril_trl.cli.common import add_gains_argument, positive_int
+from sril_trl.cli.common import add_gains_argument, comma_list, positive_int
 from sril_trl.errors import UserError
 from sril_trl.modules import CHECKPOINT_NAME
 
@@ -29,7 +29,7 @@ _POLICY_ARGS = {
 #: CLI dest -> TrainConfig field
 _TRAIN_ARGS = ("data", "preset", "obs", "out", "steps", "batch_size", "lr", "lr_backbone", "weight_decay",
                "grad_clip", "chunk_size", "d_model", "paper", "val_episodes", "val_samples", "eval_every",
-               "ckpt_every", "log_every", "seed", "task", "gains", "device")
+               "ckpt_every", "log_every", "save_at", "seed", "task", "gains", "device")
 
 
 def register(subparsers) -> None:
@@ -72,6 +72,9 @@ def register(subparsers) -> None:
     p.add_argument("--val-samples", type=int, help="max validation start steps (default 256)")
     p.add_argument("--eval-every", type=int, help="validation period in steps (default 200)")
     p.add_argument("--ckpt-every", type=int, help="checkpoint period in steps (default 500)")
+    p.add_argument("--save-at", type=comma_list(int, "steps"), metavar="STEP,STEP,...",
+                   help="also keep the weights at these steps as run folders OUT/steps/STEP (a learning curve from "
+                   "one training), e.g. 3000,10000,30000")
     p.add_argument("--log-every", type=int, help="log period in steps (default 20)")
     p.add_argument("--seed", type=int, help="default 0")
     p.add_argument("--task", help="expected task: must be the dataset's, which decides (default: the dataset's)")
