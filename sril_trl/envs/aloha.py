@@ -28,6 +28,16 @@ from torchrl.envs import EnvBase
 
 from sril_trl import keys
 from sril_trl.envs.control import ServoGains, apply_gains
+from sril_trl.envs.robot import (  # noqa: F401  (re-exported: the robot's constants were defined here)
+    ARM_JOINTS,
+    GRIPPER_CLOSE,
+    GRIPPER_OPEN,
+    INIT_MOCAP_LEFT,
+    INIT_MOCAP_RIGHT,
+    START_ARM_POSE,
+    gripper_normalize,
+    gripper_unnormalize,
+)
 from sril_trl.envs.scene import compile_physics
 from sril_trl.envs.tasks import Task, get_task
 from sril_trl.envs.tasks.base import ContactSet, MAX_STAGE
@@ -36,29 +46,10 @@ __all__ = ["AlohaEnv", "CONTROLS", "START_ARM_POSE", "gripper_normalize", "gripp
 
 logger = logging.getLogger(__name__)
 
-# Robot constants of the ACT/ALOHA sim (gym_aloha.constants).
-START_ARM_POSE = np.array(
-    [0, -0.96, 1.16, 0, -0.3, 0, 0.02239, -0.02239] * 2, dtype=np.float64
-)
-GRIPPER_CLOSE = 0.01844  # puppet finger position, closed
-GRIPPER_OPEN = 0.05800  # puppet finger position, open
-INIT_MOCAP_LEFT = np.array([-0.31718881, 0.5, 0.29525084, 1, 0, 0, 0])
-INIT_MOCAP_RIGHT = np.array([0.31718881, 0.49999888, 0.29525084, 1, 0, 0, 0])
 CONTROLS = ("joint", "joint_velocity", "ee")
 #: bound of the target velocities of ``control="joint_velocity"`` in the action spec (rad/s; gripper: 1/s)
 VELOCITY_LIMIT = 10.0
 SUBSTEPS = 10  # physics steps of 0.002 s per control step of DT = 0.02 s
-ARM_JOINTS = 6
-
-
-def gripper_normalize(x):
-    """Finger position (m) -> normalized gripper (0 closed, 1 open)."""
-    return (x - GRIPPER_CLOSE) / (GRIPPER_OPEN - GRIPPER_CLOSE)
-
-
-def gripper_unnormalize(x):
-    """Normalized gripper (0 closed, 1 open) -> finger position (m)."""
-    return x * (GRIPPER_OPEN - GRIPPER_CLOSE) + GRIPPER_CLOSE
 
 
 class AlohaEnv(EnvBase):

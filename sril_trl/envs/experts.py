@@ -22,7 +22,8 @@ import torch
 from tensordict import TensorDict
 
 from sril_trl import keys
-from sril_trl.envs.aloha import INIT_MOCAP_LEFT, INIT_MOCAP_RIGHT, AlohaEnv
+from sril_trl.envs.aloha import AlohaEnv
+from sril_trl.envs.robot import INIT_MOCAP_LEFT, INIT_MOCAP_RIGHT
 from sril_trl.envs.tasks import get_task
 from sril_trl.envs.tasks.base import MAX_STAGE, interpolate_waypoints
 

@@ -1,12 +1,11 @@
 """Export a dataset of this library as a LeRobotDataset v3.0 folder (see :mod:`sril_trl.data.lerobot`)."""
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -109,119 +108,197 @@ def _feature(values: np.ndarray, column: str) -> dict:
     return {"dtype": str(values.dtype), "shape": shape, "names": names}
 
 
+class _Layout(NamedTuple):
+    """Where each episode's frames lie in the flat step tensordict."""
+
+    lengths: list[int]
+    #: first step of each episode [episodes]
+    starts: np.ndarray
+    #: episode and frame (step in its episode) of each step [n]
+    episode_index: np.ndarray
+    frame_index: np.ndarray
+    n: int
+
+    @classmethod
+    def of(cls, data: TensorDictBase) -> "_Layout":
+        lengths = episode_lengths(data)
+        return cls(
+            lengths=lengths,
+            starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
+            episode_index=np.repeat(np.arange(len(lengths)), lengths).astype(np.int64),
+            frame_index=np.concatenate([np.arange(k) for k in lengths]).astype(np.int64),
+            n=int(data.shape[0]),
+        )
+
+    def spans(self) -> list[tuple[int, int]]:
+        """(first step, length) of each episode."""
+        return list(zip(self.starts.tolist(), self.lengths))
+
+    def per_episode(self) -> np.ndarray:
+        """A zero per episode (int64): the chunk and file indices of a single-file export."""
+        return np.zeros(len(self.lengths), dtype=np.int64)
+
+
 def _export(data, root: Path, *, task, meta, extras, codec, crf, robot_type) -> dict:
-    lengths = episode_lengths(data)
-    n = int(data.shape[0])
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    episode_index = np.repeat(np.arange(len(lengths)), lengths).astype(np.int64)
-    frame_index = np.concatenate([np.arange(k) for k in lengths]).astype(np.int64)
-    fps = LEROBOT_FPS
-    columns: dict[str, np.ndarray] = {}
-    for key in (keys.QPOS, "action"):
-        columns[_column_of(key)] = data.get(key).numpy().astype(np.float32, copy=False)
+    layout = _Layout.of(data)
     all_leaves = _leaves(data)
     images = [k for k in all_leaves if k[:2] == (keys.OBSERVATION_KEY, _IMAGE)]
-    sidecar: dict[str, Any] = {"format": "sril_trl.lerobot/1", "meta": meta, "columns": {}, "final": {}}
-    if not extras and _key(keys.ENV_STATE) in all_leaves:  # a standard LeRobot feature (state policies need it)
-        columns[_column_of(keys.ENV_STATE)] = data.get(keys.ENV_STATE).numpy()
-    if extras:
-        nxt_obs = ("next", keys.OBSERVATION_KEY)
-        for key in all_leaves:
-            if key in ((keys.QPOS[0], keys.QPOS[1]), ("action",)) or _is_image(key):
-                continue
-            value = data.get(key)
-            if key[:2] == nxt_obs:  # the following step's observation: only each episode's last one is new
-                root_key = key[1:]
-                if root_key in all_leaves:
-                    obs = data.get(root_key)
-                    ends = torch.as_tensor(starts + np.asarray(lengths) - 1)
-                    shifted = torch.ones(n, dtype=torch.bool)
-                    shifted[ends] = False
-                    if torch.equal(value[:-1][shifted[:-1]], obs[1:][shifted[:-1]]):
-                        sidecar["final"][".".join(root_key)] = value[ends].tolist()
-                        continue
-            if key == (keys.EPISODE,) and np.array_equal(value.numpy(), episode_index):
-                continue
-            if key == ("step",) and np.array_equal(value.numpy(), frame_index):
-                continue
-            column = _column_of(key) if key not in ((keys.EPISODE,), ("step",)) else key[0]
-            columns[column] = value.numpy()
-            sidecar["columns"][column] = {"key": list(key), "shape": list(value.shape[1:]), "dtype": str(value.dtype)}
-    columns.update(
-        timestamp=(frame_index / fps).astype(np.float32),
-        frame_index=frame_index,
-        episode_index=episode_index,
-        index=np.arange(n, dtype=np.int64),
-        task_index=np.zeros(n, dtype=np.int64),
-    )
+    columns, sidecar_columns, final = _step_columns(data, layout, all_leaves, extras=extras)
     _write_parquet(columns, root / DATA_PATH.format(chunk_index=0, file_index=0))
     features = {name: _feature(values, name) for name, values in columns.items()}
     stats = {name: _column_stats(values) for name, values in columns.items()}
     episode_stats: dict[str, list[dict]] = {
-        name: [_column_stats(values[s:s + k]) for s, k in zip(starts.tolist(), lengths)]
-        for name, values in columns.items()
+        name: [_column_stats(values[s:s + k]) for s, k in layout.spans()] for name, values in columns.items()
     }
     task_text = TASK_TEXT.get(task, task or "")
-
-    episodes: dict[str, Any] = {
-        "episode_index": np.arange(len(lengths), dtype=np.int64),
-        "tasks": [[task_text] for _ in lengths],
-        "length": np.asarray(lengths, dtype=np.int64),
-        "data/chunk_index": np.zeros(len(lengths), dtype=np.int64),
-        "data/file_index": np.zeros(len(lengths), dtype=np.int64),
-        "dataset_from_index": starts,
-        "dataset_to_index": starts + np.asarray(lengths, dtype=np.int64),
-    }
+    episodes = _episode_table(layout, task_text)
     for key in images:
         column = _column_of(key)
-        value = data.get(key)
-        _, c, h, w = value.shape
-        if c != 3 or value.dtype != torch.uint8:
-            raise ValueError(f"{key}: expected uint8 [T, 3, H, W] images, got {value.dtype} {list(value.shape)}")
-        writer = _VideoWriter(root / VIDEO_PATH.format(video_key=column, chunk_index=0, file_index=0),
-                              fps, h, w, codec, crf)
-        try:
-            episode_stats[column] = [writer.write(value[start:start + length])
-                                     for start, length in zip(starts.tolist(), lengths)]
-        finally:
-            stats[column] = writer.close()
-        features[column] = {
-            "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
-            "info": {"video.height": h, "video.width": w, "video.codec": "h264" if codec == "h264" else "av1",
-                     "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
-                     "video.channels": 3, "has_audio": False},
-        }
-        episodes[f"videos/{column}/chunk_index"] = np.zeros(len(lengths), dtype=np.int64)
-        episodes[f"videos/{column}/file_index"] = np.zeros(len(lengths), dtype=np.int64)
-        episodes[f"videos/{column}/from_timestamp"] = (starts / fps).astype(np.float64)
-        episodes[f"videos/{column}/to_timestamp"] = ((starts + np.asarray(lengths)) / fps).astype(np.float64)
-    import pyarrow as pa
-
-    for column, per_episode in episode_stats.items():  # LeRobot's flatten_dict({"stats": ...}): stats/<feature>/<stat>
-        for stat in per_episode[0]:
-            episodes[f"stats/{column}/{stat}"] = pa.array([e[stat] for e in per_episode])
-    episodes["meta/episodes/chunk_index"] = np.zeros(len(lengths), dtype=np.int64)
-    episodes["meta/episodes/file_index"] = np.zeros(len(lengths), dtype=np.int64)
+        episode_stats[column], stats[column], features[column] = _write_video(
+            data.get(key), key, root / VIDEO_PATH.format(video_key=column, chunk_index=0, file_index=0),
+            layout, codec=codec, crf=crf,
+        )
+        episodes.update(_video_location(column, layout))
+    episodes.update(_stats_columns(episode_stats))
+    episodes["meta/episodes/chunk_index"] = layout.per_episode()
+    episodes["meta/episodes/file_index"] = layout.per_episode()
     _write_parquet(episodes, root / EPISODES_PATH.format(chunk_index=0, file_index=0))
     _write_tasks([task_text], root / TASKS_PATH)
-    info = {
+    info = _info(layout, features, robot_type=robot_type, videos=bool(images))
+    atomic_write_json(info, root / "meta/info.json")
+    atomic_write_json(stats, root / "meta/stats.json")
+    if extras:
+        sidecar = {"format": "sril_trl.lerobot/1", "meta": {**meta, "task": task}, "columns": sidecar_columns,
+                   "final": final}
+        atomic_write_json(sidecar, root / SIDECAR)
+    return info
+
+
+def _step_columns(
+    data: TensorDictBase, layout: _Layout, all_leaves: list[tuple], *, extras: bool
+) -> tuple[dict[str, np.ndarray], dict[str, dict], dict[str, list]]:
+    """The parquet's columns (standard ones, then with ``extras`` the library's other entries), and the
+    sidecar's ``columns`` (each extra column's key, shape and dtype) and ``final`` (each observation's
+    value after each episode's last step)."""
+    columns: dict[str, np.ndarray] = {}
+    for key in (keys.QPOS, "action"):
+        columns[_column_of(key)] = data.get(key).numpy().astype(np.float32, copy=False)
+    sidecar_columns: dict[str, dict] = {}
+    final: dict[str, list] = {}
+    if not extras and _key(keys.ENV_STATE) in all_leaves:  # a standard LeRobot feature (state policies need it)
+        columns[_column_of(keys.ENV_STATE)] = data.get(keys.ENV_STATE).numpy()
+    if extras:
+        _add_extra_columns(data, layout, all_leaves, columns, sidecar_columns, final)
+    columns.update(
+        timestamp=(layout.frame_index / LEROBOT_FPS).astype(np.float32),
+        frame_index=layout.frame_index,
+        episode_index=layout.episode_index,
+        index=np.arange(layout.n, dtype=np.int64),
+        task_index=np.zeros(layout.n, dtype=np.int64),
+    )
+    return columns, sidecar_columns, final
+
+
+def _add_extra_columns(
+    data: TensorDictBase, layout: _Layout, all_leaves: list[tuple], columns: dict, sidecar_columns: dict, final: dict
+) -> None:
+    """Every entry but qpos, action and the images as a column, recorded in ``sidecar_columns``; except
+    what LeRobot's own columns already say: a ``next`` observation that is the following step's one (only
+    each episode's last value goes to ``final``), and an episode / step index equal to LeRobot's."""
+    nxt_obs = ("next", keys.OBSERVATION_KEY)
+    for key in all_leaves:
+        if key in ((keys.QPOS[0], keys.QPOS[1]), ("action",)) or _is_image(key):
+            continue
+        value = data.get(key)
+        if key[:2] == nxt_obs:  # the following step's observation: only each episode's last one is new
+            root_key = key[1:]
+            if root_key in all_leaves:
+                obs = data.get(root_key)
+                ends = torch.as_tensor(layout.starts + np.asarray(layout.lengths) - 1)
+                shifted = torch.ones(layout.n, dtype=torch.bool)
+                shifted[ends] = False
+                if torch.equal(value[:-1][shifted[:-1]], obs[1:][shifted[:-1]]):
+                    final[".".join(root_key)] = value[ends].tolist()
+                    continue
+        if key == (keys.EPISODE,) and np.array_equal(value.numpy(), layout.episode_index):
+            continue
+        if key == ("step",) and np.array_equal(value.numpy(), layout.frame_index):
+            continue
+        column = _column_of(key) if key not in ((keys.EPISODE,), ("step",)) else key[0]
+        columns[column] = value.numpy()
+        sidecar_columns[column] = {"key": list(key), "shape": list(value.shape[1:]), "dtype": str(value.dtype)}
+
+
+def _episode_table(layout: _Layout, task_text: str) -> dict[str, Any]:
+    """The columns of ``meta/episodes`` that do not depend on the cameras or the statistics."""
+    return {
+        "episode_index": np.arange(len(layout.lengths), dtype=np.int64),
+        "tasks": [[task_text] for _ in layout.lengths],
+        "length": np.asarray(layout.lengths, dtype=np.int64),
+        "data/chunk_index": layout.per_episode(),
+        "data/file_index": layout.per_episode(),
+        "dataset_from_index": layout.starts,
+        "dataset_to_index": layout.starts + np.asarray(layout.lengths, dtype=np.int64),
+    }
+
+
+def _write_video(
+    value: torch.Tensor, key: tuple, path: Path, layout: _Layout, *, codec: str, crf: int
+) -> tuple[list[dict], dict, dict]:
+    """Encode one camera's frames [T, 3, H, W] into the mp4 ``path``: (per-episode stats, stats, feature)."""
+    _, c, h, w = value.shape
+    if c != 3 or value.dtype != torch.uint8:
+        raise ValueError(f"{key}: expected uint8 [T, 3, H, W] images, got {value.dtype} {list(value.shape)}")
+    writer = _VideoWriter(path, LEROBOT_FPS, h, w, codec, crf)
+    try:
+        per_episode = [writer.write(value[start:start + length]) for start, length in layout.spans()]
+    finally:
+        whole = writer.close()
+    feature = {
+        "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+        "info": {"video.height": h, "video.width": w, "video.codec": "h264" if codec == "h264" else "av1",
+                 "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": LEROBOT_FPS,
+                 "video.channels": 3, "has_audio": False},
+    }
+    return per_episode, whole, feature
+
+
+def _video_location(column: str, layout: _Layout) -> dict[str, np.ndarray]:
+    """The ``meta/episodes`` columns that place each episode in camera ``column``'s single mp4."""
+    ends = layout.starts + np.asarray(layout.lengths)
+    return {
+        f"videos/{column}/chunk_index": layout.per_episode(),
+        f"videos/{column}/file_index": layout.per_episode(),
+        f"videos/{column}/from_timestamp": (layout.starts / LEROBOT_FPS).astype(np.float64),
+        f"videos/{column}/to_timestamp": (ends / LEROBOT_FPS).astype(np.float64),
+    }
+
+
+def _stats_columns(episode_stats: dict[str, list[dict]]) -> dict[str, Any]:
+    """LeRobot's ``flatten_dict({"stats": ...})``: a ``stats/<feature>/<stat>`` column per feature and statistic."""
+    import pyarrow as pa
+
+    return {
+        f"stats/{column}/{stat}": pa.array([e[stat] for e in per_episode])
+        for column, per_episode in episode_stats.items()
+        for stat in per_episode[0]
+    }
+
+
+def _info(layout: _Layout, features: dict, *, robot_type: str, videos: bool) -> dict:
+    """``meta/info.json``."""
+    return {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot_type,
-        "total_episodes": len(lengths),
-        "total_frames": n,
+        "total_episodes": len(layout.lengths),
+        "total_frames": layout.n,
         "total_tasks": 1,
         "chunks_size": CHUNKS_SIZE,
         "data_files_size_in_mb": 100,
         "video_files_size_in_mb": 200,
-        "fps": fps,
-        "splits": {"train": f"0:{len(lengths)}"},
+        "fps": LEROBOT_FPS,
+        "splits": {"train": f"0:{len(layout.lengths)}"},
         "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH if images else None,
+        "video_path": VIDEO_PATH if videos else None,
         "features": features,
     }
-    atomic_write_json(info, root / "meta/info.json")
-    atomic_write_json(stats, root / "meta/stats.json")
-    if extras:
-        sidecar["meta"] = {**meta, "task": task}
-        atomic_write_json(sidecar, root / SIDECAR)
-    return info

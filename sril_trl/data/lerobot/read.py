@@ -8,6 +8,7 @@ import os
 import shutil
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -163,20 +164,60 @@ def _nearest(times: np.ndarray, source_t: np.ndarray) -> np.ndarray:
 
 
 def _plan(path, *, task, resample, force_task=False):
-    """Everything but the pixels: (non-image step tensordict, meta, image plan)."""
+    """Everything but the pixels: (root, non-image step tensordict, meta, image plan)."""
     root, info = _open(path)
     features = info.get("features", {})
+    _check_required_features(root, features)
+    sidecar = json.loads((root / SIDECAR).read_text()) if (root / SIDECAR).exists() else None
+    source_meta = _source_meta(sidecar)
+    rows = _episode_rows(root, info)
+    texts = _task_texts(root, rows)
+    recorded = _recorded_tasks(sidecar, texts)
+    task = _resolve_task(root, task, recorded, force_task)
+    from sril_trl.envs import get_task
+
+    env_state_dim = get_task(task).env_state_dim
+    fps = float(info["fps"])
+    resampling = _needs_resampling(root, fps, resample)
+    cols = _read_columns(root, features, sidecar)
+    _check_columns(root, cols, features, task, env_state_dim)
+    if "timestamp" not in cols:
+        cols["timestamp"] = (cols["frame_index"].reshape(-1) / fps).astype(np.float32)
+    video_columns = [c for c, f in features.items() if f.get("dtype") == "video" and c.startswith(IMAGE_PREFIX)]
+    extra = _extra_columns(cols, sidecar)
+    episodes = _read_episodes(root, info, rows, cols, extra, video_columns, sidecar, fps=fps,
+                              resampling=resampling, env_state_dim=env_state_dim)
+    data = torch.cat(episodes.steps, 0)
+    shapes = _video_shapes(root, features, video_columns)
+    meta = _import_meta(root, info, source_meta, episodes, task=task, recorded=recorded, texts=texts,
+                        cameras=[c[len(IMAGE_PREFIX):] for c in video_columns], shapes=shapes, fps=fps,
+                        resampling=resampling)
+    return root, data, meta, {c: (episodes.image_requests, shapes[c]) for c in video_columns}
+
+
+def _check_required_features(root: Path, features: dict) -> None:
     for column, what in (("observation.state", "qpos, 14"), ("action", "14")):
         if column not in features:
             raise KeyError(f"{root} lacks the feature {column!r} ({what}); it has {sorted(features)}")
-    sidecar = json.loads((root / SIDECAR).read_text()) if (root / SIDECAR).exists() else None
+
+
+def _source_meta(sidecar: dict | None) -> dict:
+    """The ``meta.json`` an export carried (in its sidecar), less what describes the source's own files."""
     source_meta = dict(sidecar["meta"]) if sidecar else {}
     for stale in ("checksums", META_CHECKSUM):  # of the source's files and metadata: the import writes its own
         source_meta.pop(stale, None)
-    rows = _episode_rows(root, info)
+    return source_meta
+
+
+def _task_texts(root: Path, rows: dict[int, dict]) -> list[str]:
+    """The dataset's task texts (``meta/tasks``, then the episodes'), each once, in order."""
     texts = [*_read_task_texts(root), *(t for r in rows.values() for t in (r.get("tasks") or []))]
-    texts = list(dict.fromkeys(texts))  # each once, in order
-    recorded = _recorded_tasks(sidecar, texts)
+    return list(dict.fromkeys(texts))
+
+
+def _resolve_task(root: Path, task: str | None, recorded: set[str], force_task: bool) -> str:
+    """The sril task to import as: ``task``, which must be the recorded one unless ``force_task``; else the
+    recorded one."""
     if task and recorded and task not in recorded and not force_task:
         raise ValueError(f"{root} records the task {' / '.join(sorted(recorded))}, not {task}; pass "
                          f"force_task=True (--force-task) to import it as {task} anyway")
@@ -184,14 +225,19 @@ def _plan(path, *, task, resample, force_task=False):
         task = next(iter(recorded))
     if not task:
         raise ValueError(f"{root} does not say which sril task it holds; pass task= (--task), e.g. transfer_cube")
-    from sril_trl.envs import get_task
+    return task
 
-    env_state_dim = get_task(task).env_state_dim
-    fps = float(info["fps"])
+
+def _needs_resampling(root: Path, fps: float, resample: bool) -> bool:
+    """Whether the dataset's rate differs from the library's; refused unless ``resample``."""
     if abs(fps - LEROBOT_FPS) > 1e-6 and not resample:
         raise ValueError(f"{root} is recorded at {fps:g} Hz but sril_trl runs at {LEROBOT_FPS} Hz (keys.DT = "
                          f"{keys.DT} s); pass resample=True (--resample) to resample it to {LEROBOT_FPS} Hz")
-    resampling = abs(fps - LEROBOT_FPS) > 1e-6
+    return abs(fps - LEROBOT_FPS) > 1e-6
+
+
+def _read_columns(root: Path, features: dict, sidecar: dict | None) -> dict[str, np.ndarray]:
+    """The parquet columns to import (the features, LeRobot's own, an export's extras), in step order."""
     files = sorted((root / "data").rglob("*.parquet")) if (root / "data").is_dir() else []
     if not files:
         raise ValueError(f"{root} is not a LeRobot dataset (no data/**/*.parquet)")
@@ -203,16 +249,17 @@ def _plan(path, *, task, resample, force_task=False):
             if name in features or name in _STANDARD or (sidecar and name in sidecar["columns"])}
     order = np.lexsort((cols["frame_index"].reshape(-1), cols["episode_index"].reshape(-1))) \
         if "index" not in cols else np.argsort(cols["index"].reshape(-1), kind="stable")
-    cols = {k: v[order] for k, v in cols.items()}
+    return {k: v[order] for k, v in cols.items()}
+
+
+def _check_columns(root: Path, cols: dict[str, np.ndarray], features: dict, task: str, env_state_dim: int) -> None:
+    """Refuse what the bimanual ViperX env cannot use: state or action not [14], images stored in parquet,
+    object state of another size than the task's."""
     state, action = cols["observation.state"], cols["action"]
     for column, value in (("observation.state", state), ("action", action)):
         if value.shape[1:] != (keys.ACTION_DIM,):
             raise ValueError(f"{root}: {column!r} has shape {list(value.shape[1:])}; the bimanual ViperX needs "
                              f"[{keys.ACTION_DIM}] (joint order {', '.join(JOINT_NAMES[:7])}, then right_...)")
-    ep_col = cols["episode_index"].reshape(-1)
-    if "timestamp" not in cols:
-        cols["timestamp"] = (cols["frame_index"].reshape(-1) / fps).astype(np.float32)
-    video_columns = [c for c, f in features.items() if f.get("dtype") == "video" and c.startswith(IMAGE_PREFIX)]
     image_columns = [c for c, f in features.items() if f.get("dtype") == "image"]
     if image_columns:
         raise ValueError(f"{root}: image features stored in parquet ({image_columns}) are not supported, only mp4 videos")
@@ -220,20 +267,43 @@ def _plan(path, *, task, resample, force_task=False):
     if env_column in cols and cols[env_column].shape[1:] != (env_state_dim,):
         raise ValueError(f"{root}: {env_column!r} has shape {list(cols[env_column].shape[1:])}; the object state "
                          f"of {task} is [{env_state_dim}] (is the dataset of another task?)")
+
+
+def _extra_columns(cols: dict[str, np.ndarray], sidecar: dict | None) -> list[str]:
+    """The columns imported besides state and action: an export's all, a foreign dataset's known numeric ones."""
     extra = [c for c in cols if c not in _STANDARD and c not in ("observation.state", "action")]
     if not sidecar:  # a foreign dataset: keep only the columns we know, and numeric ones
         extra = [c for c in extra if c in _COLUMN_KEY and cols[c].dtype != np.bool_]
-    dt_source = 1.0 / fps
-    derived: set[str] = set()
-    missing: set[str] = set()
-    episodes, plans = [], []
-    lengths_src = []
+    return extra
+
+
+class _Episodes(NamedTuple):
+    """The episodes read by :func:`_read_episodes`."""
+
+    #: each episode's steps, images left out
+    steps: list[TensorDict]
+    #: each episode's image plan: camera column -> (mp4 file, [(time in the file, output step)])
+    image_requests: list[dict]
+    #: each episode's frame count in the source (before resampling)
+    source_lengths: list[int]
+    #: the signals derived from others, and those filled with zeros
+    derived: set[str]
+    missing: set[str]
+
+
+def _read_episodes(root: Path, info: dict, rows: dict[int, dict], cols: dict[str, np.ndarray], extra: list[str],
+                   video_columns: list[str], sidecar: dict | None, *, fps: float, resampling: bool,
+                   env_state_dim: int) -> _Episodes:
+    """Each episode of ``cols`` as steps of this library (resampled to its rate if ``resampling``), with
+    what is missing derived or filled, and where its video frames are."""
+    ep_col = cols["episode_index"].reshape(-1)
+    out = _Episodes(steps=[], image_requests=[], source_lengths=[], derived=set(), missing=set())
     start = 0
     for episode in np.unique(ep_col):
         sel = np.nonzero(ep_col == episode)[0]
         if len(sel) < 2:
             raise ValueError(f"{root}: episode {int(episode)} has {len(sel)} frame(s); at least 2 are needed")
-        lengths_src.append(len(sel))
+        out.source_lengths.append(len(sel))
         t_src = cols["timestamp"][sel].reshape(-1).astype(np.float64)
         _check_timestamps(root, int(episode), t_src, fps)
         values = {c: cols[c][sel] for c in ("observation.state", "action", *extra)}
@@ -241,68 +311,97 @@ def _plan(path, *, task, resample, force_task=False):
         if resampling:
             values = {c: _interp(times, t_src, v, v.dtype.kind == "f") for c, v in values.items()}
         n = len(times)
-        dt = keys.DT if resampling else dt_source
-        td = TensorDict({}, batch_size=[n])
-        for c, v in values.items():
-            key = tuple(sidecar["columns"][c]["key"]) if sidecar and c in sidecar["columns"] else _key_of(c)
-            tensor = torch.from_numpy(np.ascontiguousarray(v))
-            if sidecar and c in sidecar["columns"]:
-                tensor = tensor.reshape(n, *sidecar["columns"][c]["shape"])
-            elif key[0] == "next" and tensor.ndim == 1:
-                tensor = tensor.unsqueeze(-1)
-            td.set(key, tensor)
-        qpos, act = td.get(keys.QPOS), td.get("action")
-        if keys.EPISODE not in td.keys():
-            td.set(keys.EPISODE, torch.full((n,), int(episode), dtype=torch.int64))
-        if "step" not in td.keys():
-            td.set("step", torch.arange(n))
-        if keys.QVEL not in td.keys(include_nested=True):
-            td.set(keys.QVEL, torch.cat([torch.zeros(1, keys.ACTION_DIM), torch.diff(qpos, dim=0) / dt], 0))
-            derived.add("qvel")
-        if keys.LAST_ACTION not in td.keys(include_nested=True):
-            td.set(keys.LAST_ACTION, torch.cat([qpos[:1], act[:-1]], 0))
-            derived.add("last_action")
-        if keys.ACTION_QVEL not in td.keys():
-            td.set(keys.ACTION_QVEL, (act - td.get(keys.LAST_ACTION)) / dt)
-            derived.add("action_qvel")
-        if keys.EEFT not in td.keys(include_nested=True):
-            td.set(keys.EEFT, torch.zeros(n, 2))
-            missing.add("eeft")
-        if keys.ENV_STATE not in td.keys(include_nested=True):
-            td.set(keys.ENV_STATE, torch.zeros(n, env_state_dim))
-            missing.add("env_state")
-        if not sidecar or not any(sidecar["columns"][c]["key"][0] == "done" for c in sidecar["columns"]):
-            done = torch.zeros(n, 1, dtype=torch.bool)
-            next_done = done.clone()
-            next_done[-1] = True
-            for key, value in (("done", done), ("terminated", done.clone()), ("truncated", done.clone()),
-                               (("next", "done"), next_done), (("next", "terminated"), torch.zeros_like(next_done)),
-                               (("next", "truncated"), next_done.clone())):
-                if key not in td.keys(include_nested=True):
-                    td.set(key, value)
-        if ("next", "reward") not in td.keys(include_nested=True):
-            td.set(("next", "reward"), torch.zeros(n, 1))
-        obs = td.get(keys.OBSERVATION_KEY)
-        for key in _leaves(obs):
-            full = ("next", keys.OBSERVATION_KEY, *key)
-            if full in td.keys(include_nested=True):
-                continue
-            final = (sidecar or {}).get("final", {}).get(".".join((keys.OBSERVATION_KEY, *key)))
-            value = obs.get(key)
-            last = torch.tensor(final[len(episodes)], dtype=value.dtype)[None] if final is not None else value[-1:]
-            td.set(full, torch.cat([value[1:], last], 0))
+        td = _columns_to_steps(values, n, sidecar)
+        _derive_signals(td, int(episode), keys.DT if resampling else 1.0 / fps, out.derived)
+        _fill_absent_signals(td, env_state_dim, sidecar, out.missing)
+        _add_next_observation(td, sidecar, len(out.steps))
         # images: for each output step, the source frame's time in its video file
         src_index = _nearest(times, t_src) if resampling else np.arange(n)
         plan = {}
         for column in video_columns:
             file, offset = _video_file(root, info, rows.get(int(episode)), column, int(episode))
             plan[column] = (file, [(offset + float(t_src[i]), start + k) for k, i in enumerate(src_index)])
-        plans.append(plan)
-        episodes.append(td)
+        out.image_requests.append(plan)
+        out.steps.append(td)
         start += n
-    if not episodes:
+    if not out.steps:
         raise ValueError(f"{root} holds no frames")
-    data = torch.cat(episodes, 0)
+    return out
+
+
+def _columns_to_steps(values: dict[str, np.ndarray], n: int, sidecar: dict | None) -> TensorDict:
+    """One episode's columns as ``n`` steps under our keys (an export's keys and shapes from its sidecar)."""
+    td = TensorDict({}, batch_size=[n])
+    for c, v in values.items():
+        key = tuple(sidecar["columns"][c]["key"]) if sidecar and c in sidecar["columns"] else _key_of(c)
+        tensor = torch.from_numpy(np.ascontiguousarray(v))
+        if sidecar and c in sidecar["columns"]:
+            tensor = tensor.reshape(n, *sidecar["columns"][c]["shape"])
+        elif key[0] == "next" and tensor.ndim == 1:
+            tensor = tensor.unsqueeze(-1)
+        td.set(key, tensor)
+    return td
+
+
+def _derive_signals(td: TensorDict, episode: int, dt: float, derived: set[str]) -> None:
+    """Add the episode and step indices and, from qpos and action, the velocities and last action the
+    episode lacks (steps ``dt`` apart); record the derived ones in ``derived``."""
+    n = td.shape[0]
+    qpos, act = td.get(keys.QPOS), td.get("action")
+    if keys.EPISODE not in td.keys():
+        td.set(keys.EPISODE, torch.full((n,), episode, dtype=torch.int64))
+    if "step" not in td.keys():
+        td.set("step", torch.arange(n))
+    if keys.QVEL not in td.keys(include_nested=True):
+        td.set(keys.QVEL, torch.cat([torch.zeros(1, keys.ACTION_DIM), torch.diff(qpos, dim=0) / dt], 0))
+        derived.add("qvel")
+    if keys.LAST_ACTION not in td.keys(include_nested=True):
+        td.set(keys.LAST_ACTION, torch.cat([qpos[:1], act[:-1]], 0))
+        derived.add("last_action")
+    if keys.ACTION_QVEL not in td.keys():
+        td.set(keys.ACTION_QVEL, (act - td.get(keys.LAST_ACTION)) / dt)
+        derived.add("action_qvel")
+
+
+def _fill_absent_signals(td: TensorDict, env_state_dim: int, sidecar: dict | None, missing: set[str]) -> None:
+    """Zeros for the gripper torques and object state the episode lacks (recorded in ``missing``), done
+    flags as ACT files have them (done on the last step) unless an export carried its own, zero rewards."""
+    n = td.shape[0]
+    if keys.EEFT not in td.keys(include_nested=True):
+        td.set(keys.EEFT, torch.zeros(n, 2))
+        missing.add("eeft")
+    if keys.ENV_STATE not in td.keys(include_nested=True):
+        td.set(keys.ENV_STATE, torch.zeros(n, env_state_dim))
+        missing.add("env_state")
+    if not sidecar or not any(sidecar["columns"][c]["key"][0] == "done" for c in sidecar["columns"]):
+        done = torch.zeros(n, 1, dtype=torch.bool)
+        next_done = done.clone()
+        next_done[-1] = True
+        for key, value in (("done", done), ("terminated", done.clone()), ("truncated", done.clone()),
+                           (("next", "done"), next_done), (("next", "terminated"), torch.zeros_like(next_done)),
+                           (("next", "truncated"), next_done.clone())):
+            if key not in td.keys(include_nested=True):
+                td.set(key, value)
+    if ("next", "reward") not in td.keys(include_nested=True):
+        td.set(("next", "reward"), torch.zeros(n, 1))
+
+
+def _add_next_observation(td: TensorDict, sidecar: dict | None, index: int) -> None:
+    """The ``next`` observations the episode lacks: the following step's, after the last step the value an
+    export recorded (the ``index``-th episode's in the sidecar's ``final``), else the last one repeated."""
+    obs = td.get(keys.OBSERVATION_KEY)
+    for key in _leaves(obs):
+        full = ("next", keys.OBSERVATION_KEY, *key)
+        if full in td.keys(include_nested=True):
+            continue
+        final = (sidecar or {}).get("final", {}).get(".".join((keys.OBSERVATION_KEY, *key)))
+        value = obs.get(key)
+        last = torch.tensor(final[index], dtype=value.dtype)[None] if final is not None else value[-1:]
+        td.set(full, torch.cat([value[1:], last], 0))
+
+
+def _video_shapes(root: Path, features: dict, video_columns: list[str]) -> dict[str, tuple[int, int]]:
+    """(H, W) of each camera, from its feature's shape (HWC, or CHW when its names say so)."""
     shapes = {}
     for column in video_columns:
         feature = features[column]
@@ -312,10 +411,14 @@ def _plan(path, *, task, resample, force_task=False):
             raise ValueError(f"{root}: video feature {column} has shape {shape}, expected 3 dims")
         h, w = (shape[1], shape[2]) if names and names[0].startswith("channel") else (shape[0], shape[1])
         shapes[column] = (h, w)
-    cameras = [c[len(IMAGE_PREFIX):] for c in video_columns]
-    missing |= set(source_meta.get("missing", []))  # what an earlier import filled stays recorded
-    derived |= set(source_meta.get("derived", [])) - missing
-    derived_list = sorted(derived | missing)
+    return shapes
+
+
+def _import_meta(root: Path, info: dict, source_meta: dict, episodes: _Episodes, *, task: str, recorded: set[str],
+                 texts: list[str], cameras: list[str], shapes: dict, fps: float, resampling: bool) -> dict:
+    """The imported dataset's ``meta.json``: an export's own meta, updated with what this import did."""
+    missing = episodes.missing | set(source_meta.get("missing", []))  # what an earlier import filled stays recorded
+    derived = episodes.derived | (set(source_meta.get("derived", [])) - missing)
     meta = dict(source_meta)
     meta.update(
         task=task,
@@ -324,7 +427,7 @@ def _plan(path, *, task, resample, force_task=False):
         dt=keys.DT,
         fps=LEROBOT_FPS,
         source="lerobot",
-        derived=derived_list,
+        derived=sorted(derived | missing),
         missing=sorted(missing),
         lerobot={
             "path": str(root.resolve()),
@@ -332,13 +435,25 @@ def _plan(path, *, task, resample, force_task=False):
             "fps": fps,
             "robot_type": info.get("robot_type"),
             "resampled": resampling,
-            "source_episode_lengths": lengths_src,
+            "source_episode_lengths": episodes.source_lengths,
             "tasks": sorted(texts),
         },
     )
     meta.setdefault("control", "joint")
     if shapes:
         meta["image_size"] = list(next(iter(shapes.values())))
+    if recorded and task not in recorded:
+        meta["lerobot"]["recorded_task"] = " / ".join(sorted(recorded))
+    notes = _import_notes(missing, derived, task=task, recorded=recorded, fps=fps, resampling=resampling)
+    if notes:
+        meta["lerobot"]["notes"] = notes
+    return meta
+
+
+def _import_notes(missing: set[str], derived: set[str], *, task: str, recorded: set[str], fps: float,
+                  resampling: bool) -> list[str]:
+    """What a user of the imported dataset should know: the signals filled or derived, a resampling, a
+    forced task."""
     notes = []
     if "eeft" in missing:
         notes.append("eeft (gripper torques) is absent: zeros; SPAM's min-max normalization maps the constant "
@@ -350,11 +465,8 @@ def _plan(path, *, task, resample, force_task=False):
     if resampling:
         notes.append(f"resampled from {fps:g} Hz to {LEROBOT_FPS} Hz (state/action linear, images nearest frame)")
     if recorded and task not in recorded:
-        meta["lerobot"]["recorded_task"] = " / ".join(sorted(recorded))
         notes.append(f"imported as {task} although the dataset records {' / '.join(sorted(recorded))} (force_task)")
-    if notes:
-        meta["lerobot"]["notes"] = notes
-    return root, data, meta, {c: (plans, shapes[c]) for c in video_columns}
+    return notes
 
 
 def _fill_images(data: TensorDictBase, images: dict, fps: float) -> None:

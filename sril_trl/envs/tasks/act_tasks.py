@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sril_trl.envs.robot import RIGHT_FINGERS
 from sril_trl.envs.tasks.base import (
     ContactSet,
     Task,
@@ -24,8 +25,6 @@ from sril_trl.envs.tasks.base import (
     register_task,
 )
 
-LEFT_FINGERS = ("vx300s_left/10_left_gripper_finger", "vx300s_left/10_right_gripper_finger")
-RIGHT_FINGERS = ("vx300s_right/10_left_gripper_finger", "vx300s_right/10_right_gripper_finger")
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 
 

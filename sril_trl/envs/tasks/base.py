@@ -19,6 +19,8 @@ from typing import ClassVar, Sequence
 import mujoco
 import numpy as np
 
+from sril_trl.envs.scene import load_spec
+
 __all__ = [
     "Task",
     "TASKS",
@@ -131,8 +133,6 @@ class Task:
     # -- scene ---------------------------------------------------------------------------------
     def build_spec(self, control: str) -> mujoco.MjSpec:
         """The scene for ``control`` ("joint" or "ee"). Default: gym-aloha's file as shipped."""
-        from sril_trl.envs.scene import load_spec
-
         return load_spec(self.scene_xml[control])
 
     def bind(self, physics) -> "BoundTask":

@@ -48,6 +48,7 @@ from sril_trl.envs.tasks.act_tasks import IDENTITY_QUAT, uniform_pose
 from sril_trl.envs.tasks.base import ContactSet, Waypoint, axis_angle_quat, quat_mul, register_task
 from sril_trl.envs.tasks.belt import RollerConveyor
 from sril_trl.envs.tasks.props import OpenBox, PropBound, PropTask, add_cube, add_prop
+from sril_trl.keys import DT
 
 __all__ = ["ConveyorHandover", "BELT", "PART_HALF", "RECEIVE_XY"]
 
@@ -62,7 +63,6 @@ HANDLE = ((-(BOX.outer + 0.015), 0.0, -BOX.thickness + 0.015), (0.015, 0.0125, 0
 BOX_GEOMS = (*BOX.geom_names("blue_box"), "blue_box_handle")
 #: where the left arm puts the box: in front of the conveyor, reachable by both arms (x, y)
 RECEIVE_XY = np.array([0.03, 0.40])
-DT = 0.02
 
 
 class ConveyorBound(PropBound):

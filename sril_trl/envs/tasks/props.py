@@ -28,6 +28,8 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from sril_trl.envs.robot import START_ARM_POSE
+from sril_trl.envs.scene import load_spec
 from sril_trl.envs.tasks.base import BoundTask, Task
 
 __all__ = [
@@ -51,8 +53,6 @@ _FRICTION = [1.0, 0.005, 0.0001]
 
 def base_spec(xml_name: str, remove: Sequence[str] = ()) -> mujoco.MjSpec:
     """A gym-aloha scene without the named bodies and without its keyframe (its qpos size no longer fits)."""
-    from sril_trl.envs.scene import load_spec
-
     spec = load_spec(xml_name)
     for name in remove:
         body = spec.body(name)
@@ -196,9 +196,6 @@ def start_mocap_poses() -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=1)
 def _start_mocap_poses() -> tuple[np.ndarray, np.ndarray]:
-    from sril_trl.envs.aloha import START_ARM_POSE
-    from sril_trl.envs.scene import load_spec
-
     model = load_spec("bimanual_viperx_end_effector_transfer_cube.xml").compile()
     data = mujoco.MjData(model)
     data.qpos[: len(START_ARM_POSE)] = START_ARM_POSE

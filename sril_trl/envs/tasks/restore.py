@@ -25,6 +25,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from sril_trl.envs.robot import LEFT_BASE, START_ARM_POSE
 from sril_trl.envs.tasks.act_tasks import IDENTITY_QUAT, uniform_pose
 from sril_trl.envs.tasks.base import ContactSet, Waypoint, axis_angle_quat, quat_mul, register_task
 from sril_trl.envs.tasks.props import (
@@ -39,8 +40,6 @@ from sril_trl.envs.tasks.props import (
 
 BOX = OpenBox(inner=0.04, thickness=0.003, wall_height=0.03, mass=0.03)  # the props default
 BOX_GEOMS = BOX.geom_names("blue_box")
-#: xy of the left arm's base (gym-aloha's vx300s_left body)
-LEFT_BASE = np.array([-0.469, 0.5])
 
 
 class _RestoreTask(PropTask):
@@ -198,8 +197,6 @@ class BimanualRestore(_RestoreTask):
 
     def homed(self, physics) -> bool:
         """Every arm joint within ``home_tol`` of the start pose (fingers excluded)."""
-        from sril_trl.envs.aloha import START_ARM_POSE  # local: aloha imports the task registry
-
         qpos = physics.data.qpos
         arms = np.r_[qpos[0:6], qpos[8:14]]
         start = np.r_[START_ARM_POSE[0:6], START_ARM_POSE[8:14]]
