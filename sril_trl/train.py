@@ -322,7 +322,7 @@ def _non_finite(what: str, step: int, out: Path) -> str:
             "data, lower lr or grad_clip")
 
 
-def _train(cfg: TrainConfig) -> Path:
+def _check_config(cfg: TrainConfig) -> None:
     if cfg.preset not in PRESETS:
         raise ValueError(f"preset must be one of {PRESETS}, got {cfg.preset!r}")
     for name in ("steps", "batch_size", "eval_every", "ckpt_every", "log_every", "val_samples"):
@@ -331,33 +331,52 @@ def _train(cfg: TrainConfig) -> Path:
     bad = [x for x in cfg.save_at if isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= cfg.steps]
     if bad:
         raise ValueError(f"save_at: every step must be an int in 1..steps={cfg.steps}, got {bad}")
-    save_at = set(cfg.save_at)
+
+
+def _find_checkpoint(cfg: TrainConfig) -> dict | None:
+    """The checkpoint a ``resume`` continues (``None``: a fresh run); an existing one without ``resume`` is refused."""
     out = Path(cfg.out)
     ckpt_path = out / CHECKPOINT_NAME
-    world, rank = distributed.world_size(), distributed.rank()
-    main = rank == 0
+    if ckpt_path.exists():
+        if not cfg.resume:
+            raise FileExistsError(f"{str(ckpt_path)!r} exists: pass resume=True (--resume) or another out dir")
+        return load_checkpoint(ckpt_path)
+    if cfg.resume:
+        logger.warning("resume: no checkpoint in %s, starting from scratch", out)
+    return None
 
-    def find_checkpoint():
-        if ckpt_path.exists():
-            if not cfg.resume:
-                raise FileExistsError(f"{str(ckpt_path)!r} exists: pass resume=True (--resume) or another out dir")
-            return load_checkpoint(ckpt_path)
-        if cfg.resume:
-            logger.warning("resume: no checkpoint in %s, starting from scratch", out)
-        return None
 
-    # rank 0 reads the run directory (the only rank that writes it) and sends the checkpoint to the others
-    resumed = distributed.run_on_main(find_checkpoint)
+def _set_threads(cfg: TrainConfig, resumed: dict | None) -> None:
+    """``cfg.threads``: as asked, else the checkpoint's, else the current count; then set for this process."""
     saved_threads = (resumed or {}).get("train_config", {}).get("threads") if resumed is not None else None
     if cfg.threads is None:
         cfg.threads = int(saved_threads or torch.get_num_threads())
     elif saved_threads is not None and int(saved_threads) != cfg.threads:
         logger.warning("resume: %s was trained with %d threads, continuing with %d: the result will not be "
-                       "bit-identical to an uninterrupted run", out, saved_threads, cfg.threads)
+                       "bit-identical to an uninterrupted run", cfg.out, saved_threads, cfg.threads)
     if cfg.threads < 1:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
     torch.set_num_threads(cfg.threads)
 
+
+@dataclass
+class _TrainingData:
+    """The checked training data and what the checkpoint records of it."""
+
+    flat: Any
+    data_dir: str | None
+    policy_kwargs: dict
+    task: str | None
+    fingerprint: str | None
+    gains: ServoGains
+    train_data: dict
+    train_idx: torch.Tensor
+    val_idx: torch.Tensor
+
+
+def _load_data(cfg: TrainConfig, resumed: dict | None) -> _TrainingData:
+    """Read and check the dataset against the config, its task and (on resume) the checkpoint; split episodes."""
+    ckpt_path = Path(cfg.out) / CHECKPOINT_NAME
     flat, meta, data_dir = load_source(cfg.data)
     policy_kwargs = cfg.policy_kwargs()
     if cfg.obs == "pixels" and meta.get("cameras") and "cameras" not in policy_kwargs:
@@ -366,22 +385,7 @@ def _train(cfg: TrainConfig) -> Path:
     check_finite(flat)
     if resumed is not None:
         _check_resume(cfg, policy_kwargs, resumed["config"])
-    data_task = meta.get("task")
-    shapes = {key: tuple(flat.get(key).shape) for key in (keys.ENV_STATE, ("next", *keys.ENV_STATE), keys.ACTION_KEY)
-              if flat.get(key, None) is not None}
-    if data_dir is not None:  # a known task, whose sizes the data has
-        check_task(data_task, shapes, data_dir)
-    if cfg.task is not None and data_task is not None and cfg.task != data_task:
-        raise ValueError(
-            f"task {cfg.task!r} does not match the dataset's: {data_dir} holds demos of {data_task!r} "
-            "(the dataset's task decides; leave task unset)"
-        )
-    task = cfg.task or data_task
-    if cfg.task is not None and data_task is None:
-        from sril_trl.envs import get_task
-
-        get_task(cfg.task)  # unknown: ValueError listing the known ones
-        check_task(cfg.task, shapes, "the training data")
+    task = _check_data_task(cfg, flat, meta.get("task"), data_dir)
     if resumed is not None and resumed.get("task") is not None and task is not None and resumed["task"] != task:
         raise ValueError(f"resume: {ckpt_path} was trained for task {resumed['task']!r}, the data is {task!r}")
     fingerprint = dataset_fingerprint(meta) if data_dir is not None else None
@@ -395,147 +399,226 @@ def _train(cfg: TrainConfig) -> Path:
     train_idx, val_idx = split_episodes(flat, cfg.val_episodes, cfg.seed)
     seg, seg_last = episode_segments(flat)
     longest = int((seg_last - torch.arange(seg.numel())).max()) + 1
-    chunk_size = policy_kwargs["chunk_size"]
-    if chunk_size > longest:
+    if policy_kwargs["chunk_size"] > longest:
         raise ValueError(
-            f"chunk_size={chunk_size} is longer than every episode (the longest has {longest} steps); "
-            "use a chunk_size <= the episode length"
+            f"chunk_size={policy_kwargs['chunk_size']} is longer than every episode (the longest has {longest} "
+            "steps); use a chunk_size <= the episode length"
         )
+    return _TrainingData(flat, data_dir, policy_kwargs, task, fingerprint, gains, train_data, train_idx, val_idx)
 
-    device = distributed.rank_device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    if resumed is not None:
-        sampling = {k: policy_kwargs[k] for k in INFERENCE_ONLY_KWARGS if policy_kwargs.get(k) is not None}
-        policy = make_policy(**{**resumed["config"], **sampling}, stats=TensorDict(resumed["stats"]))
-        policy.load_state_dict(resumed["state_dict"])
-    else:
+
+def _check_data_task(cfg: TrainConfig, flat, data_task: str | None, data_dir: str | None) -> str | None:
+    """The task trained for: the dataset's (a known one, whose sizes the data has), which ``cfg.task`` must match."""
+    shapes = {key: tuple(flat.get(key).shape) for key in (keys.ENV_STATE, ("next", *keys.ENV_STATE), keys.ACTION_KEY)
+              if flat.get(key, None) is not None}
+    if data_dir is not None:
+        check_task(data_task, shapes, data_dir)
+    if cfg.task is not None and data_task is not None and cfg.task != data_task:
+        raise ValueError(
+            f"task {cfg.task!r} does not match the dataset's: {data_dir} holds demos of {data_task!r} "
+            "(the dataset's task decides; leave task unset)"
+        )
+    if cfg.task is not None and data_task is None:
+        from sril_trl.envs import get_task
+
+        get_task(cfg.task)  # unknown: ValueError listing the known ones
+        check_task(cfg.task, shapes, "the training data")
+    return cfg.task or data_task
+
+
+class _TrainingRun:
+    """One training on one rank: the policy, its loss and optimizer, the batch stream and the log.
+
+    Set up from the checked data (a fresh policy, or the resumed checkpoint's weights, optimizer, step and RNG
+    streams); :meth:`step` takes one optimizer step, :meth:`validate` the validation losses (and ``best.pt``),
+    :meth:`save` a checkpoint. The order of every random draw is the single-process code's, so a resumed run
+    ends with the weights of an uninterrupted one.
+    """
+
+    def __init__(self, cfg: TrainConfig, data: _TrainingData, resumed: dict | None) -> None:
+        self.cfg, self.data, self.resumed = cfg, data, resumed
+        self.out = Path(cfg.out)
+        self.world, self.rank = distributed.world_size(), distributed.rank()
+        self.main = self.rank == 0
+        self.device = distributed.rank_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        self.policy = self._policy().to(self.device).train()
+        self.loss_module = make_loss(self.policy)
+        self.optim = _optimizer(self.policy, cfg)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1)
+        if self.rank > 0:  # each rank draws its own batches and dropout masks; rank 0 keeps the single-process ones
+            self.gen.manual_seed(distributed.rank_seed(cfg.seed, self.rank, "sampler"))
+            torch.manual_seed(distributed.rank_seed(cfg.seed, self.rank, "torch"))
+        self.step_count = 0
+        self.log: dict = {"train": [], "val": []}
+        self.best = math.inf
+        if resumed is not None:
+            self._restore(resumed)
+        # gradients averaged over the ranks in backward (DDP); one process computes the loss directly
+        self.forward = (self.loss_module if self.world == 1
+                        else distributed.DataParallelLoss(self.loss_module, self.device))
+        if self.world > 1:
+            self._log_data_parallel()
+        targets = [keys.ACTION_KEY, keys.ACTION_QVEL] if cfg.preset == "sril" else [keys.ACTION_KEY]
+        self.dataset = ChunkDataset(data.flat, data.train_idx, chunk_size=data.policy_kwargs["chunk_size"],
+                                    target_keys=targets, obs_keys=self.policy.in_keys)
+        val_idx = data.val_idx
+        if val_idx.numel() > cfg.val_samples:
+            val_idx = val_idx[torch.linspace(0, val_idx.numel() - 1, cfg.val_samples).round().long()]
+        self.val_idx = val_idx
+        self.window: dict[str, list[float]] = {}
+        if self.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(cfg.to_json(), self.out / "config.json")
+
+    def _policy(self) -> ChunkPolicy:
+        data, resumed = self.data, self.resumed
+        if resumed is not None:
+            sampling = {k: data.policy_kwargs[k] for k in INFERENCE_ONLY_KWARGS
+                        if data.policy_kwargs.get(k) is not None}
+            policy = make_policy(**{**resumed["config"], **sampling}, stats=TensorDict(resumed["stats"]))
+            policy.load_state_dict(resumed["state_dict"])
+            return policy
+        flat = data.flat
         stat_keys = [k for k in (*TARGET_KEYS, *STATE_KEYS) if flat.get(k, None) is not None]
-        stats = compute_stats(flat.select(*stat_keys)[train_idx].to_tensordict())
-        policy = make_policy(cfg.preset, **policy_kwargs, stats=stats, task=task)
-    policy = policy.to(device).train()
-    loss_module = make_loss(policy)
-    optim = _optimizer(policy, cfg)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-    if rank > 0:  # each rank draws its own batches and dropout masks; rank 0 keeps the single-process streams
-        gen.manual_seed(distributed.rank_seed(cfg.seed, rank, "sampler"))
-        torch.manual_seed(distributed.rank_seed(cfg.seed, rank, "torch"))
-    step = 0
-    log = {"train": [], "val": []}
-    best = math.inf
-    if resumed is not None:
-        optim.load_state_dict(resumed["optimizer"])
-        step = int(resumed["step"])
-        _restore_rng(resumed["rng"], gen, cfg.seed, rank, step)
-        best = float(resumed.get("best_val", math.inf))
-        if main and (out / "log.json").exists():
-            old = json.loads((out / "log.json").read_text())
-            log = {k: [e for e in old.get(k, []) if e["step"] <= step] for k in ("train", "val")}
-        if main:
-            logger.info("resumed %s at step %d", ckpt_path, step)
-    # gradients averaged over the ranks in backward (DDP); one process computes the loss directly
-    forward = loss_module if world == 1 else distributed.DataParallelLoss(loss_module, device)
-    if world > 1:
-        log["distributed"] = {"world_size": world, "backend": distributed.backend_for(device),
-                              "batch_size_per_rank": cfg.batch_size, "effective_batch_size": world * cfg.batch_size}
-        if main:
+        stats = compute_stats(flat.select(*stat_keys)[data.train_idx].to_tensordict())
+        return make_policy(self.cfg.preset, **data.policy_kwargs, stats=stats, task=data.task)
+
+    def _restore(self, resumed: dict) -> None:
+        self.optim.load_state_dict(resumed["optimizer"])
+        self.step_count = int(resumed["step"])
+        _restore_rng(resumed["rng"], self.gen, self.cfg.seed, self.rank, self.step_count)
+        self.best = float(resumed.get("best_val", math.inf))
+        if self.main and (self.out / "log.json").exists():
+            old = json.loads((self.out / "log.json").read_text())
+            self.log = {k: [e for e in old.get(k, []) if e["step"] <= self.step_count] for k in ("train", "val")}
+        if self.main:
+            logger.info("resumed %s at step %d", self.out / CHECKPOINT_NAME, self.step_count)
+
+    def _log_data_parallel(self) -> None:
+        world, batch, backend = self.world, self.cfg.batch_size, distributed.backend_for(self.device)
+        self.log["distributed"] = {"world_size": world, "backend": backend, "batch_size_per_rank": batch,
+                                   "effective_batch_size": world * batch}
+        if self.main:
             logger.info("data-parallel training on %d ranks (%s): batch %d per rank, effective batch %d x %d = %d",
-                        world, distributed.backend_for(device), cfg.batch_size, world, cfg.batch_size,
-                        world * cfg.batch_size)
+                        world, backend, batch, world, batch, world * batch)
 
-    targets = [keys.ACTION_KEY, keys.ACTION_QVEL] if cfg.preset == "sril" else [keys.ACTION_KEY]
-    dataset = ChunkDataset(flat, train_idx, chunk_size=chunk_size, target_keys=targets, obs_keys=policy.in_keys)
-    if val_idx.numel() > cfg.val_samples:
-        val_idx = val_idx[torch.linspace(0, val_idx.numel() - 1, cfg.val_samples).round().long()]
-    if main:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(cfg.to_json(), out / "config.json")
-
-    def checkpoint(path: Path, resumable: bool = True) -> None:
-        """Rank 0 writes; a resumable checkpoint is collective (every rank's RNG streams, replica check)."""
-        extra = dict(step=step, best_val=best, train_config=cfg.to_json(), data_dir=data_dir,
-                     data_fingerprint=fingerprint, gains=gains.to_dict(), train_data=train_data)
-        if resumable:
-            rng = {"sampler": gen.get_state(), "torch": torch.get_rng_state()}
-            if world > 1:
-                streams = distributed.gather_to_main(rng)
-                prints = distributed.check_replicas(policy, step)
-                log.setdefault("replicas", []).append({"step": step, "sha256": prints})
-                rng = dict(streams[0], ranks=streams[1:]) if main else rng
-                extra.update(world_size=world)
-            extra.update(optimizer=optim.state_dict(), rng=rng)
-        if main:
-            save_checkpoint(policy_checkpoint(policy, **extra), path)
-
-    def evaluate() -> None:
-        nonlocal best
-        if val_idx.numel() == 0:
-            return
-        val = _validate(loss_module, dataset, val_idx, cfg.batch_size, device, rank, world)
-        log["val"].append({"step": step, **val})
-        if val["loss"] < best:
-            best = val["loss"]
-            checkpoint(out / "best.pt", resumable=False)
-        if main:
-            atomic_write_json(log, out / "log.json")
-
-    if resumed is None:
-        evaluate()
-    window: dict[str, list[float]] = {}
-    t0 = time.perf_counter()
-    desc = "train" if world == 1 else f"train [{world} ranks x batch {cfg.batch_size} = {world * cfg.batch_size}]"
-    bar = tqdm(total=cfg.steps, initial=step, desc=desc, disable=not cfg.progress or not main, dynamic_ncols=True)
-    while step < cfg.steps:
-        batch = dataset.sample(cfg.batch_size, gen).to(device)
-        loss_td = forward(batch)
+    def step(self) -> None:
+        """One optimizer step on a fresh batch; its losses go to the current log window."""
+        batch = self.dataset.sample(self.cfg.batch_size, self.gen).to(self.device)
+        loss_td = self.forward(batch)
         loss = total_loss(loss_td)
         loss_value = loss.item()
-        if world == 1 and not math.isfinite(loss_value):
-            raise NonFiniteError(_non_finite(f"training loss is {loss_value}", step, out))
-        optim.zero_grad(set_to_none=True)
+        if self.world == 1 and not math.isfinite(loss_value):
+            raise NonFiniteError(_non_finite(f"training loss is {loss_value}", self.step_count, self.out))
+        self.optim.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip))
         # data-parallel: the gradients are the ranks' average, so a non-finite loss on any rank makes the
         # gradient norm non-finite on every rank, and all stop at the same step (no extra collective per step)
-        if world > 1 and not (math.isfinite(loss_value) and math.isfinite(float(grad_norm))):
-            raise NonFiniteError(_non_finite(f"training loss {loss_value} / gradient norm {float(grad_norm)} on "
-                                             f"rank {rank} (a rank's non-finite loss reaches every rank's gradients)",
-                                             step, out))
-        optim.step()
-        step += 1
-        bar.update(1)
-        window.setdefault("loss", []).append(loss_value)
-        window.setdefault("grad_norm", []).append(float(grad_norm))
+        if self.world > 1 and not (math.isfinite(loss_value) and math.isfinite(grad_norm)):
+            raise NonFiniteError(_non_finite(
+                f"training loss {loss_value} / gradient norm {grad_norm} on rank {self.rank} (a rank's non-finite "
+                "loss reaches every rank's gradients)", self.step_count, self.out))
+        self.optim.step()
+        self.step_count += 1
+        self.window.setdefault("loss", []).append(loss_value)
+        self.window.setdefault("grad_norm", []).append(grad_norm)
         for k in ("loss_reconstruction", "loss_kl"):
             if k in loss_td.keys():
-                window.setdefault(k, []).append(float(loss_td[k]))
+                self.window.setdefault(k, []).append(float(loss_td[k]))
+
+    def close_window(self, seconds: float) -> dict:
+        """The log entry of the steps since the last one (mean losses, samples/s over ``seconds``)."""
+        means = {k: sum(v) / len(v) for k, v in self.window.items()}
+        if self.world > 1:  # the window's losses averaged over the ranks (grad_norm is the same on every rank)
+            means.update(_mean_over_ranks({k: v for k, v in means.items() if k != "grad_norm"}))
+        # samples of every rank: the effective batch is world x batch_size
+        entry = {"step": self.step_count, **means,
+                 "samples_per_s": len(self.window["loss"]) * self.cfg.batch_size * self.world / seconds}
+        self.log["train"].append(entry)
+        self.window = {}
+        return entry
+
+    def validate(self) -> None:
+        """The validation losses into the log, ``best.pt`` at a new best (nothing without validation episodes)."""
+        if self.val_idx.numel() == 0:
+            return
+        val = _validate(self.loss_module, self.dataset, self.val_idx, self.cfg.batch_size, self.device, self.rank,
+                        self.world)
+        self.log["val"].append({"step": self.step_count, **val})
+        if val["loss"] < self.best:
+            self.best = val["loss"]
+            self.save(self.out / "best.pt", resumable=False)
+        self.write_log()
+
+    def save(self, path: Path, resumable: bool = True) -> None:
+        """Rank 0 writes; a resumable checkpoint is collective (every rank's RNG streams, replica check)."""
+        data = self.data
+        extra = dict(step=self.step_count, best_val=self.best, train_config=self.cfg.to_json(),
+                     data_dir=data.data_dir, data_fingerprint=data.fingerprint, gains=data.gains.to_dict(),
+                     train_data=data.train_data)
+        if resumable:
+            rng = {"sampler": self.gen.get_state(), "torch": torch.get_rng_state()}
+            if self.world > 1:
+                streams = distributed.gather_to_main(rng)
+                prints = distributed.check_replicas(self.policy, self.step_count)
+                self.log.setdefault("replicas", []).append({"step": self.step_count, "sha256": prints})
+                rng = dict(streams[0], ranks=streams[1:]) if self.main else rng
+                extra.update(world_size=self.world)
+            extra.update(optimizer=self.optim.state_dict(), rng=rng)
+        if self.main:
+            save_checkpoint(policy_checkpoint(self.policy, **extra), path)
+
+    def save_curve_point(self) -> None:
+        """A learning-curve point: the weights now as their own run folder ``RUN/steps/<step>``."""
+        folder = self.out / "steps" / str(self.step_count)
+        self.save(folder / CHECKPOINT_NAME, resumable=False)
+        if self.main:
+            atomic_write_json(self.cfg.to_json(), folder / "config.json")
+
+    def write_log(self) -> None:
+        if self.main:
+            atomic_write_json(self.log, self.out / "log.json")
+
+
+def _train(cfg: TrainConfig) -> Path:
+    _check_config(cfg)
+    ckpt_path = Path(cfg.out) / CHECKPOINT_NAME
+    # rank 0 reads the run directory (the only rank that writes it) and sends the checkpoint to the others
+    resumed = distributed.run_on_main(lambda: _find_checkpoint(cfg))
+    _set_threads(cfg, resumed)
+    run = _TrainingRun(cfg, _load_data(cfg, resumed), resumed)
+    if resumed is None:
+        run.validate()
+    world = run.world
+    desc = "train" if world == 1 else f"train [{world} ranks x batch {cfg.batch_size} = {world * cfg.batch_size}]"
+    bar = tqdm(total=cfg.steps, initial=run.step_count, desc=desc, disable=not cfg.progress or not run.main,
+               dynamic_ncols=True)
+    save_at = set(cfg.save_at)
+    t0 = time.perf_counter()
+    while run.step_count < cfg.steps:
+        run.step()
+        step = run.step_count
+        bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
-            means = {k: sum(v) / len(v) for k, v in window.items()}
-            if world > 1:  # the window's losses averaged over the ranks (grad_norm is the same on every rank)
-                means.update(_mean_over_ranks({k: v for k, v in means.items() if k != "grad_norm"}))
-            # samples of every rank: the effective batch is world x batch_size
-            entry = {"step": step, **means,
-                     "samples_per_s": len(window["loss"]) * cfg.batch_size * world / (time.perf_counter() - t0)}
-            log["train"].append(entry)
+            entry = run.close_window(time.perf_counter() - t0)
             bar.set_postfix(loss=f"{entry['loss']:.4f}")
-            window, t0 = {}, time.perf_counter()
+            t0 = time.perf_counter()
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            evaluate()
-            bar.set_postfix(loss=f"{log['train'][-1]['loss']:.4f}" if log["train"] else None,
-                            val=f"{best:.4f}")
+            run.validate()
+            bar.set_postfix(loss=f"{run.log['train'][-1]['loss']:.4f}" if run.log["train"] else None,
+                            val=f"{run.best:.4f}")
         if step % cfg.ckpt_every == 0 or step == cfg.steps:
-            checkpoint(ckpt_path)
-            if main:
-                atomic_write_json(log, out / "log.json")
-        if step in save_at:  # a learning-curve point: its own run folder, weights only
-            checkpoint(out / "steps" / str(step) / CHECKPOINT_NAME, resumable=False)
-            if main:
-                atomic_write_json(cfg.to_json(), out / "steps" / str(step) / "config.json")
+            run.save(ckpt_path)
+            run.write_log()
+        if step in save_at:
+            run.save_curve_point()
     bar.close()
-    if main and resumed is not None and int(resumed["step"]) >= cfg.steps:
-        logger.info("checkpoint already at step %d >= steps=%d, nothing to do", step, cfg.steps)
+    if run.main and resumed is not None and int(resumed["step"]) >= cfg.steps:
+        logger.info("checkpoint already at step %d >= steps=%d, nothing to do", run.step_count, cfg.steps)
     if not distributed.run_on_main(ckpt_path.exists):
-        checkpoint(ckpt_path)
-    if main:
-        atomic_write_json(log, out / "log.json")
+        run.save(ckpt_path)
+    run.write_log()
     distributed.barrier()  # the checkpoint is written when train() returns, on every rank
     return ckpt_path
