@@ -1,0 +1,86 @@
+"""Does a command lead close the recorded-data gap on the stock servos? (issue 27, item 4)
+
+Policies trained on stride-N demos recorded on the stock servos see, when rolled out 3x faster on the same
+servos, joint states that trail their commands 1.4-2x further than in training
+(``benchmarks/observation_lag.py``). :class:`~sril_trl.transforms.lead.CommandLead` sends each executed
+command ``gain`` steps ahead along its last step (velocity feed-forward from the commands). This script
+evaluates checkpoints under each gain, on validation seeds only (200000..), with the ``sril`` execution and
+each checkpoint's calibrated COT/MCOD for those servos (``sril calibrate``; none: the defaults).
+
+Usage::
+
+    .venv/bin/python benchmarks/command_lead.py --task bimanual_insertion \\
+        --run runs/bench/recorded/runs/bimanual_insertion/act_stride3_stock_s0,... \\
+        --gains stock --leads 0,0.5,1,2 --episodes 20 [--arms-only] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+
+import torch
+
+from sril_trl.evaluation.calibrate import with_calibration
+from sril_trl.evaluation.metrics import wilson_interval
+from sril_trl.evaluation.rollout import TimedPolicy, make_eval_env, run_episode
+from sril_trl.keys import DT
+from sril_trl.modules import load_policy
+from sril_trl.transforms.lead import CommandLead
+
+#: the arm joints of the 14 action dims (6 per arm; dims 6 and 13 are the grippers)
+ARM_DIMS = [*range(6), *range(7, 13)]
+
+
+def evaluate_lead(run: str, task: str, gains: str, lead: float, episodes: int, seed: int,
+                  arms_only: bool) -> dict:
+    policy = load_policy(run, task=task).eval()
+    offload = with_calibration({}, run, task, gains)
+    env = make_eval_env(policy, task, "sril", gains=gains, **offload)
+    env.insert_transform(0, CommandLead(lead, dims=ARM_DIMS if arms_only else None))
+    timed = TimedPolicy(policy)
+    results = [run_episode(env, timed, seed + i)[0] for i in range(episodes)]
+    env.close()
+    wins = [r for r in results if r.success]
+    return {"run": run, "gains": gains, "lead": lead, "arms_only": arms_only, "episodes": episodes,
+            "successes": len(wins), "max_stage_mean": sum(r.max_stage for r in results) / episodes,
+            "steps_mean": sum(r.control_steps for r in wins) / len(wins) if wins else None,
+            "calls_mean": sum(r.policy_calls for r in wins) / len(wins) if wins else None,
+            "offload": offload}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--run", required=True, help="comma-separated checkpoint folders")
+    parser.add_argument("--gains", default="stock")
+    parser.add_argument("--leads", default="0,0.5,1,2")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=200_000, help="validation seeds by default")
+    parser.add_argument("--arms-only", action="store_true", help="no lead on the grippers")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rows = []
+    for lead in (float(x) for x in args.leads.split(",")):
+        for run in args.run.split(","):
+            rows.append(evaluate_lead(run, args.task, args.gains, lead, args.episodes, args.seed, args.arms_only))
+    print(f"{platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}; {args.task} on {args.gains} "
+          f"servos, seeds {args.seed}.. ({args.episodes} per checkpoint), sril execution, calibrated COT\n")
+    print("| lead (steps) | success | 95% CI | per checkpoint | steps | robot time |\n|---:|---:|---:|---|---:|---:|")
+    for lead in sorted({r["lead"] for r in rows}):
+        group = [r for r in rows if r["lead"] == lead]
+        wins, n = sum(r["successes"] for r in group), sum(r["episodes"] for r in group)
+        lo, hi = wilson_interval(wins, n)
+        steps = [r["steps_mean"] for r in group if r["steps_mean"] is not None]
+        mean_steps = sum(steps) / len(steps) if steps else float("nan")
+        print(f"| {lead:g} | {wins / n:.0%} | {lo:.0%}-{hi:.0%} | "
+              f"{'/'.join(str(r['successes']) for r in group)} | {mean_steps:.0f} | {mean_steps * DT:.2f} s |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"machine": platform.platform(), "task": args.task, "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
