@@ -9,8 +9,8 @@ A table in a page is a marked block; everything between the two markers is gener
 NAME is a folder under ``benchmarks/results/`` (several, comma-separated, for ``fast`` and ``table1``); KIND
 picks the renderer, which is the project's own table code:
 
-- ``bench``: ``sril_trl.evaluation.bench.markdown_table`` of ``NAME/summary.json`` (the bench's ``table.md``);
-- ``latency``: ``sril_trl.evaluation.latency.markdown_table`` of ``NAME/summary.json`` (a latency sweep);
+- ``bench``: ``sril_trl.evaluation.report.bench_table`` of ``NAME/summary.json`` (the bench's ``table.md``);
+- ``latency``: ``sril_trl.evaluation.report.latency_table`` of ``NAME/summary.json`` (a latency sweep);
 - ``fast``: ``benchmarks/fast_table.py`` (``load_rows`` of every NAME's summary, then ``task_table`` per task);
 - ``table1``: ``sril_trl.evaluation.table1.paper_layout_table`` (``intervals``: ``interval_table``) of the
   rows of ``NAME/summary.json`` (a ``sril table1`` merge), ``extra=variant:downsample:gains;...`` as
@@ -74,7 +74,7 @@ def _summary(results: Path, name: str) -> dict:
 
 
 def _keep(rows: list[dict], options: dict) -> list[dict]:
-    from sril_trl.evaluation.bench import row_key
+    from sril_trl.evaluation.rows import row_key
 
     if "tasks" in options:
         tasks = options["tasks"].split(",")
@@ -106,13 +106,11 @@ def render(spec: str, results: Path = RESULTS) -> str:
         if len(names) != 1:
             raise BlockError(f"{kind} takes one folder, got {names}")
         summary = dict(_summary(results, names[0]))
-        if kind == "bench":
-            from sril_trl.evaluation.bench import markdown_table
+        from sril_trl.evaluation.report import bench_table, latency_table
 
+        if kind == "bench":
             summary["rows"] = _keep(summary["rows"], options)
-        else:
-            from sril_trl.evaluation.latency import markdown_table
-        return _demote(markdown_table(summary).strip("\n"))
+        return _demote((bench_table if kind == "bench" else latency_table)(summary).strip("\n"))
     if kind == "fast":
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from fast_table import load_rows, task_table

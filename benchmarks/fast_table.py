@@ -13,7 +13,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sril_trl.evaluation.bench import row_key, row_name
+from sril_trl.evaluation.rows import row_key, row_name
 from sril_trl.evaluation.table1 import pooled_cells
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from sril_trl.evaluation.bench import row_key, row_name
+from sril_trl.evaluation.rows import row_key, row_name
 
 DT = 0.02
 

@@ -131,6 +131,33 @@ def test_tiny_bench_writes_the_schema(tmp_path):
     assert (tmp_path / "cache" / "tiny" / "runs" / "transfer_cube" / "act_spam_s0" / "done.json").exists()
 
 
+def test_bench_reuses_an_evaluation_only_with_its_settings(tmp_path, monkeypatch):
+    from sril_trl.evaluation import api
+    from sril_trl.evaluation.store import SETTINGS_KEY
+
+    cfg = BenchConfig(name="cache", tasks=["transfer_cube"], variants=["act_te"], train_seeds=[0], demos=2,
+                      episodes=1, max_steps=8, steps=2, batch_size=4, chunk_size=5, d_model=16,
+                      policy={"nheads": 2, "enc_layers": 1}, root=str(tmp_path / "results"),
+                      cache=str(tmp_path / "cache"))
+    path = tmp_path / "results" / "cache" / "evals" / "transfer_cube" / "act_te_s0.json"
+    assert run_bench(cfg)["rows"][0]["episodes"] == 1
+    assert json.loads(path.read_text())[SETTINGS_KEY]["episodes"] == 1
+    # other settings: evaluated again (not reused because the file exists), the file overwritten
+    more = BenchConfig(**{**cfg.__dict__, "episodes": 2})
+    assert run_bench(more)["rows"][0]["episodes"] == 2
+    assert json.loads(path.read_text())[SETTINGS_KEY]["episodes"] == 2
+    # a JSON from before the bench recorded its settings is reused when what it records agrees ...
+    report = json.loads(path.read_text())
+    del report[SETTINGS_KEY]
+    path.write_text(json.dumps(report))
+    with monkeypatch.context() as patch:
+        patch.setattr(api, "evaluate", lambda *a, **k: pytest.fail("a cached evaluation was redone"))
+        assert run_bench(more)["rows"][0]["episodes"] == 2
+    # ... and evaluated again when it does not (two episodes recorded, one asked for)
+    assert run_bench(cfg)["rows"][0]["episodes"] == 1
+    assert json.loads(path.read_text())[SETTINGS_KEY]["episodes"] == 1
+
+
 def test_bench_trains_the_diffusion_rows_with_their_own_settings(tmp_path):
     cfg = BenchConfig(name="dp", tasks=["transfer_cube"], train_seeds=[0], demos=2, episodes=1, steps=3,
                       batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},

@@ -79,8 +79,9 @@ def config_from_args(args):
 
 
 def run(args) -> int:
-    from sril_trl.evaluation.bench import markdown_table, run_bench
+    from sril_trl.evaluation.bench import run_bench
+    from sril_trl.evaluation.report import bench_table
 
     summary = run_bench(config_from_args(args), command="sril " + shlex.join(sys.argv[1:]))
-    print(markdown_table(summary))
+    print(bench_table(summary))
     return 0

@@ -51,7 +51,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from sril_trl.evaluation.latency import LatencySweepConfig, markdown_table, run_latency_sweep
+    from sril_trl.evaluation.latency import LatencySweepConfig, run_latency_sweep
+    from sril_trl.evaluation.report import latency_table
 
     runs = {preset: r for preset, r in (("act", args.act_run), ("sril", args.sril_run),
                                         ("diffusion", args.diffusion_run)) if r}
@@ -62,5 +63,5 @@ def run(args) -> int:
         workers=args.workers,
     )
     summary = run_latency_sweep(cfg, command="sril " + shlex.join(sys.argv[1:]))
-    print(markdown_table(summary))
+    print(latency_table(summary))
     return 0

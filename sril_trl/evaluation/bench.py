@@ -10,8 +10,9 @@ rows, executed like ``act_te`` / with offloading). ``BenchConfig.diffusion`` ove
 diffusion checkpoint (it needs more steps than ACT). Every stage of the pipeline is cached under the output folder
 (datasets, checkpoints, one JSON per evaluation), so an interrupted bench resumes; a task whose evaluation JSONs
 are all in the results folder is read back from them without recording or training anything (the cache folder
-may be gone, e.g. on a fresh clone). With ``train_jobs`` > 1 every
-checkpoint is trained first, that many side by side in their own processes
+may be gone, e.g. on a fresh clone); one made with other settings is not reused but evaluated again
+(:func:`~sril_trl.evaluation.store.cached_report`). With ``train_jobs`` > 1 every checkpoint is trained
+first, that many side by side in their own processes
 (:func:`~sril_trl.evaluation.bench_checkpoints.train_checkpoints`: the same tensors as one after the other).
 
 Fast execution: ``downsample`` lists the demo accelerations SRIL is trained on (``spam``, ``strideN``,
@@ -20,7 +21,8 @@ Diffusion Policy) are trained once on the raw demos and evaluated under every se
 is credited to the controller alone; SRIL gets one checkpoint per (acceleration, servos), trained on the
 accelerated demos re-simulated on those servos (``resimulate``, required for non-stock servos). With
 ``calibrate`` the ``sril`` row uses the COT/MCOD that :func:`~sril_trl.evaluation.calibrate.calibrate` picks on
-validation seeds. Every row carries ``downsample`` (``"none"`` for the baselines) and ``gains``.
+validation seeds. Every row carries ``downsample`` (``"none"`` for the baselines) and ``gains``. The rows are
+:mod:`~sril_trl.evaluation.rows`' registry, the tables and plots :mod:`~sril_trl.evaluation.report`'s.
 
 Examples:
     >>> from sril_trl.evaluation.bench import ROWS
@@ -29,54 +31,27 @@ Examples:
 """
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
-import os
-import platform
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-import torch
-
 from sril_trl import launcher
-from sril_trl.data.demos import atomic_write_json
-from sril_trl.data.lock import output_lock
 from sril_trl.envs.control import ServoGains, parse_gains
+from sril_trl.evaluation import store
 from sril_trl.evaluation.bench_checkpoints import (
     DIFFUSION_OVERRIDES, CheckpointJob, checkpoint_dir, train_checkpoint, train_checkpoints)
+from sril_trl.evaluation.report import bench_plot, bench_table, num
+from sril_trl.evaluation.rows import ACCELERATED, ROW_NAMES, ROWS, row_key, row_name  # noqa: F401
+from sril_trl.evaluation.store import run_summary  # noqa: F401
 
 __all__ = ["ROWS", "ROW_NAMES", "ACCELERATED", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
 
 logger = logging.getLogger(__name__)
 
-#: variant -> (checkpoint preset, SRILOffload mode)
-ROWS = {
-    "act_chunk": ("act", "act_chunk"),
-    "act_te": ("act", "act_te"),
-    "sril_no_sil": ("sril", "act_te"),
-    "sril": ("sril", "sril"),
-    "diffusion": ("diffusion", "act_chunk"),
-    "diffusion_te": ("diffusion", "act_te"),
-    "diffusion_sril": ("diffusion", "sril"),
-    "sril_act_no_sil": ("act", "act_te"),
-    "sril_act": ("act", "sril"),
-}
-#: the variants whose checkpoints are trained on the accelerated demos (the others on the raw demos)
-ACCELERATED = ("sril_no_sil", "sril", "sril_act_no_sil", "sril_act")
-ROW_NAMES = {
-    "act_chunk": "ACT (No Integration)",
-    "act_te": "ACT",
-    "sril_no_sil": "SRIL (W/O SIL)",
-    "sril": "SRIL",
-    "diffusion": "Diffusion Policy",
-    "diffusion_te": "Diffusion Policy (TE)",
-    "diffusion_sril": "Diffusion Policy + offloading",
-    "sril_act_no_sil": "SRIL (ACT net, W/O SIL)",
-    "sril_act": "SRIL (ACT net)",
-}
+#: the bench's table.md (:func:`sril_trl.evaluation.report.bench_table`)
+markdown_table = bench_table
 
 
 @dataclass
@@ -272,19 +247,28 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
     return gains, sril_gains
 
 
+def _settings(cfg: BenchConfig, task: str, variant: str, run: Path, gains: ServoGains) -> dict:
+    """The settings an evaluation of the bench is cached with (:func:`~sril_trl.evaluation.store.eval_settings`)."""
+    mode = ROWS[variant][1]
+    return store.eval_settings(run, episodes=cfg.episodes, eval_seed=cfg.eval_seed, max_steps=cfg.max_steps,
+                               gains=gains, mode=mode, offload={**cfg.offload, **cfg.task_offload.get(task, {})},
+                               calibration=cfg.calibrate)
+
+
 def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
-    from sril_trl.evaluation import evaluate
+    from sril_trl.evaluation.api import evaluate
     from sril_trl.modules import load_policy
 
     mode = ROWS[variant][1]
-    if result_file.exists():
-        return json.loads(result_file.read_text())
+    settings = _settings(cfg, task, variant, run, gains)
+    cached = store.cached_report(result_file, settings, legacy=True, stale="evaluate")
+    if cached is not None:
+        return cached
     policy = load_policy(run, task=task)
     report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, gains=gains,
                       max_steps=cfg.max_steps, workers=cfg.workers, **_offload_kwargs(cfg, task, mode, run, gains))
     report["checkpoint"] = str(run)
-    result_file.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(report, result_file)
+    store.save_report(result_file, report, settings)
     return report
 
 
@@ -295,9 +279,7 @@ def run_bench(cfg: BenchConfig, command: str = "") -> dict:
     the same name is refused.
     """
     all_gains, sril_gains = check_config(cfg)
-    with contextlib.ExitStack() as stack:
-        for folder in dict.fromkeys([cfg.out.resolve(), cfg.work.resolve()]):
-            stack.enter_context(output_lock(folder))
+    with store.results_lock(cfg.out, cfg.work):
         return _run_bench(cfg, all_gains, sril_gains, command)
 
 
@@ -371,30 +353,37 @@ def _planned_rows(cfg: BenchConfig, task: str, all_gains: list[ServoGains], sril
                     for data, g in _sril_servos(cfg, sril_gains) for v in srils)
 
 
+def _row_checkpoint(cfg: BenchConfig, task: str, variant: str, seed: int, method: str, data_gains: ServoGains) -> Path:
+    """The run folder of a row's checkpoint (what :func:`train_checkpoint` returns for it)."""
+    preset = ROWS[variant][0]
+    tag = "" if method == "none" else _checkpoint_tag(preset, method, data_gains)
+    return checkpoint_dir(cfg, CheckpointJob(task, preset, seed, cfg.work / "data" / task, tag))
+
+
+def _cached_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[tuple[tuple, dict | None]]:
+    """Every planned row of ``task`` with its cached evaluation (None: not evaluated yet); a cached evaluation
+    made with other settings is refused here, before anything is trained."""
+    out = []
+    for row in _planned_rows(cfg, task, all_gains, sril_gains):
+        variant, seed, method, gains, data_gains = row
+        settings = _settings(cfg, task, variant, _row_checkpoint(cfg, task, variant, seed, method, data_gains), gains)
+        out.append((row, store.cached_report(_result_file(cfg, task, *row), settings, legacy=True, stale="evaluate")))
+    return out
+
+
 def _task_evaluated(cfg: BenchConfig, task: str, all_gains, sril_gains) -> bool:
     """Whether every row of ``task`` has its evaluation JSON (then nothing is recorded or trained for it)."""
-    return all(_result_file(cfg, task, *row).exists()
-               for row in _planned_rows(cfg, task, all_gains, sril_gains))
+    return all(report is not None for _, report in _cached_rows(cfg, task, all_gains, sril_gains))
 
 
 def _finished_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[dict] | None:
     """The rows of ``task`` read back from its evaluation JSONs when every one of them is there (even if the
     cache folder is gone); ``None`` otherwise."""
-    if not _task_evaluated(cfg, task, all_gains, sril_gains):
+    cached = _cached_rows(cfg, task, all_gains, sril_gains)
+    if any(report is None for _, report in cached):
         return None
     logger.info("%s: every evaluation is in %s; nothing to train", task, cfg.out / "evals" / task)
-    return [_row(task, *row[:4], json.loads(_result_file(cfg, task, *row).read_text()), row[4], cfg.resimulate)
-            for row in _planned_rows(cfg, task, all_gains, sril_gains)]
-
-
-def run_summary(command: str, cfg, rows: list[dict]) -> dict:
-    """A results summary: the command, the machine, the config dataclass ``cfg`` and the ``rows``."""
-    return {
-        "command": command,
-        "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
-        "rows": rows,
-    }
+    return [_row(task, *row[:4], report, row[4], cfg.resimulate) for row, report in cached]
 
 
 def _row(task, variant, seed, downsample, gains, report, data_gains: ServoGains, resimulated: bool = False) -> dict:
@@ -405,148 +394,11 @@ def _row(task, variant, seed, downsample, gains, report, data_gains: ServoGains,
     row = {"task": task, "variant": variant, "train_seed": seed, "downsample": downsample, "gains": gains.name,
            "train_data": data, "train_gains": data_gains.name, "offload": report["offload"], **report["summary"]}
     logger.info("%s %s [%s, %s] seed %d: success %.0f%%, steps %s, calls %s", task, variant, downsample,
-                gains.name, seed, 100 * row["success_rate"], _num(row["steps_mean"], "{:.1f}"),
-                _num(row["policy_calls_mean"], "{:.1f}"))
+                gains.name, seed, 100 * row["success_rate"], num(row["steps_mean"], "{:.1f}"),
+                num(row["policy_calls_mean"], "{:.1f}"))
     return row
 
 
-def row_key(row: dict) -> tuple[str, str, str]:
-    """(variant, downsample, gains) of a summary row (older summaries: SPAM / stock). A checkpoint trained on
-    recorded accelerated demos and run on other servos than recorded them is ``"<method> recorded"``, so that
-    it is told apart from one trained on demos re-simulated on the servos it runs on.
-
-    Examples:
-        >>> row_key({"variant": "sril_act", "downsample": "stride3", "gains": "high", "train_data": "recorded",
-        ...          "train_gains": "stock"})
-        ('sril_act', 'stride3 recorded', 'high')
-        >>> row_key({"variant": "sril_act", "downsample": "stride3", "gains": "high", "train_data": "resimulated",
-        ...          "train_gains": "high"})
-        ('sril_act', 'stride3', 'high')
-    """
-    default = "spam" if ROWS.get(row["variant"], ("sril",))[0] == "sril" else "none"
-    downsample, gains = row.get("downsample", default), row.get("gains", "stock")
-    if row.get("train_data") == "recorded" and row.get("train_gains", gains) != gains:
-        downsample = f"{downsample} recorded"
-    return row["variant"], downsample, gains
-
-
-def row_name(key: tuple[str, str, str], keys: Sequence[tuple[str, str, str]] = ()) -> str:
-    """The row's Table I name, with its acceleration and servos when the table has several."""
-    variant, downsample, gains = key
-    name = ROW_NAMES.get(variant, variant)
-    several_gains = len({k[2] for k in keys}) > 1 or gains != "stock"
-    several_methods = len({k[1] for k in keys if k[1] != "none"}) > 1 or downsample not in ("none", "spam")
-    parts = ([downsample] if several_methods and downsample != "none" else []) + ([gains] if several_gains else [])
-    return f"{name} [{', '.join(parts)}]" if parts else name
-
-
-def _mean_over_seeds(rows: list[dict], task: str, key: tuple[str, str, str]) -> dict | None:
-    picked = [r for r in rows if r["task"] == task and row_key(r) == key]
-    if not picked:
-        return None
-    out = {}
-    for key in ("success_rate", "steps_mean", "robot_time_s", "loop_time_s", "wall_s", "policy_calls_mean",
-                "rendered_frames_mean"):
-        values = [r[key] for r in picked if _defined(r[key])]  # None: no success in that run
-        out[key] = sum(values) / len(values) if values else None
-    out["stage_rates"] = {
-        col: sum(r["stage_rates"][col] for r in picked) / len(picked) for col in picked[0]["stage_rates"]
-    }
-    out["episodes"] = sum(r["episodes"] for r in picked)
-    out["seeds"] = len(picked)
-    return out
-
-
-def _defined(x) -> bool:
-    return x is not None and x == x
-
-
-def _pct(x) -> str:
-    return f"{100 * x:.1f}%" if _defined(x) else "-"
-
-
-def _num(x, fmt: str = "{:.2f}") -> str:
-    return fmt.format(x) if _defined(x) else "-"
-
-
-def markdown_table(summary: dict) -> str:
-    """Table I layout (two stage columns + cost time per task) and the speed columns, means over seeds.
-
-    Speed-ups are against ACT (TE) on the stock servos (the reference) and, where the row runs on other
-    servos, against ACT (TE) on the same servos (so that the controller alone is not credited)."""
-    rows = summary["rows"]
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
-    keys = list(dict.fromkeys(row_key(r) for r in rows))
-    lines = []
-    for task in tasks:
-        cols = list(next(r for r in rows if r["task"] == task)["stage_rates"])
-        ref = _mean_over_seeds(rows, task, ("act_te", "none", "stock"))
-        lines += [
-            f"### {task}",
-            "",
-            f"| Policy | {cols[0]} | {cols[1]} | Cost time (loop) | steps | robot time | policy calls "
-            f"| wall s | speed-up vs ACT (loop / robot time) | vs ACT on the same servos (robot time) |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for key in keys:
-            m = _mean_over_seeds(rows, task, key)
-            if m is None:
-                continue
-            same = _mean_over_seeds(rows, task, ("act_te", "none", key[2]))
-            lines.append(
-                f"| {row_name(key, keys)} | {_pct(m['stage_rates'][cols[0]])} | "
-                f"{_pct(m['stage_rates'][cols[1]])} | {_num(m['loop_time_s'])}s | {_num(m['steps_mean'], '{:.0f}')} | "
-                f"{_num(m['robot_time_s'])}s | {_num(m['policy_calls_mean'], '{:.0f}')} | {_num(m['wall_s'])} | "
-                f"{_ratio(ref, m, 'loop_time_s')} / {_ratio(ref, m, 'robot_time_s')} | "
-                f"{_ratio(same, m, 'robot_time_s') if key[2] != 'stock' else '-'} |"
-            )
-        n = _mean_over_seeds(rows, task, keys[0]) or {"episodes": 0, "seeds": 0}
-        lines += ["", f"({n['episodes']} episodes per row over {n['seeds']} training seed(s); times are "
-                      f"means over successful episodes.)", ""]
-    return "\n".join(lines)
-
-
-def _ratio(ref: dict | None, m: dict, field: str) -> str:
-    if ref is None or not (_defined(ref[field]) and _defined(m[field])):
-        return "-"
-    return f"{ref[field] / m[field]:.2f}x"
-
-
 def write_reports(summary: dict, out: Path) -> None:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(summary, out / "summary.json")
-    table = markdown_table(summary)
-    header = f"Command: `{summary['command']}`\n\nMachine: {summary['machine']}\n\n"
-    (out / "table.md").write_text(header + table + "\n")
-    try:
-        _plot(summary, out / "speed.png")
-    except Exception as err:  # noqa: BLE001 - a plot must not lose the results
-        logger.warning("could not plot: %s", err)
-
-
-def _plot(summary: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = summary["rows"]
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
-    keys = list(dict.fromkeys(row_key(r) for r in rows))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5 + 0.25 * max(0, len(keys) - 6)))
-    width = 0.8 / max(len(keys), 1)
-    for j, key in enumerate(keys):
-        ms = [_mean_over_seeds(rows, t, key) or {} for t in tasks]
-        xs = [i + j * width for i in range(len(tasks))]
-        axes[0].bar(xs, [m.get("success_rate") or 0 for m in ms], width, label=row_name(key, keys))
-        axes[1].bar(xs, [m.get("loop_time_s") or 0 for m in ms], width)
-    for ax, title in zip(axes, ("success rate", "loop time to success (s)")):
-        ax.set_xticks([i + 0.4 - width / 2 for i in range(len(tasks))], tasks)
-        ax.set_title(title)
-    # below the bars: with 5+ rows a legend inside the axes covers them
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.06 * ((len(labels) + 2) // 3) + 0.02, 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    """Write the bench's ``summary.json``, ``table.md`` and ``speed.png`` to ``out``."""
+    store.write_summary(summary, out, bench_table, bench_plot, "speed.png")

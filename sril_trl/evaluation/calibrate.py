@@ -30,7 +30,8 @@ from pathlib import Path
 from typing import Sequence
 
 from sril_trl.data.demos import atomic_write_json
-from sril_trl.evaluation.rollout import evaluate, policy_gains
+from sril_trl.evaluation.api import evaluate
+from sril_trl.evaluation.rollout import policy_gains
 
 __all__ = ["VALIDATION_SEED", "DEFAULT_COTS", "CALIBRATION_FILE", "choose", "calibrate", "calibration_path",
            "load_calibration", "with_calibration"]

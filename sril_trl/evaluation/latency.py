@@ -10,10 +10,11 @@ runs on.
 
 Every evaluation is cached as one JSON under ``<root>/<name>/evals/<task>/``, together with the settings
 that made it, so an interrupted sweep resumes. A cached result made with other settings is refused and
-never reused silently. The folder is locked while the sweep runs. The sweep writes ``summary.json``
+never reused silently (:func:`~sril_trl.evaluation.store.cached_report`, the bench's cache rule too). The folder
+is locked while the sweep runs. The sweep writes ``summary.json``
 (``rows`` with ``task, variant, execution, delay, train_seed, episodes, success_rate, stage_rates,
 robot_time_s, loop_time_s, policy_calls_mean``, the held steps and the mean delay per call), ``table.md``
-(means over seeds) and ``success_vs_delay.png``.
+(means over seeds) and ``success_vs_delay.png`` (:mod:`~sril_trl.evaluation.report`).
 
 Examples:
     >>> from sril_trl.evaluation.latency import result_name
@@ -22,18 +23,17 @@ Examples:
 """
 from __future__ import annotations
 
-import json
 import logging
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-from sril_trl.data.demos import atomic_write_json
-from sril_trl.data.lock import output_lock
-from sril_trl.errors import UserError
-from sril_trl.evaluation.bench import ROW_NAMES, ROWS, run_summary
-from sril_trl.transforms.latency import EXECUTIONS, MEASURED, SYNC_TIMELINE, check_delay
+from sril_trl.evaluation import store
+from sril_trl.evaluation.report import MEAN_FIELDS, latency_plot, latency_table, mean_rows  # noqa: F401
+from sril_trl.evaluation.rows import ROWS
+from sril_trl.evaluation.store import StaleResultError, run_summary
+from sril_trl.transforms.latency import EXECUTIONS, check_delay
 
 __all__ = ["DEFAULT_DELAYS", "LatencySweepConfig", "run_latency_sweep", "result_name", "markdown_table",
            "StaleResultError"]
@@ -42,13 +42,8 @@ logger = logging.getLogger(__name__)
 
 #: the delays of the sweep (control steps; 12 ~ the paper-size pixel policy's 243 ms per call on a CPU)
 DEFAULT_DELAYS = (0, 1, 2, 4, 8, 12)
-#: the summary fields averaged over training seeds in the table
-MEAN_FIELDS = ("success_rate", "steps_mean", "robot_time_s", "loop_time_s", "policy_calls_mean", "held_steps_mean",
-               "delay_mean")
-
-
-class StaleResultError(UserError, ValueError):
-    """A cached evaluation was made with other settings than the sweep asks for."""
+#: the sweep's table.md and plot (:mod:`sril_trl.evaluation.report`)
+markdown_table, plot = latency_table, latency_plot
 
 
 @dataclass
@@ -146,7 +141,7 @@ def run_latency_sweep(cfg: LatencySweepConfig, command: str = "") -> dict:
     skipped = [v for v in cfg.variants if not cfg.runs.get(ROWS[v][0])]
     if skipped:
         logger.info("latency sweep: no checkpoint for %s (give their preset's runs)", ", ".join(skipped))
-    with output_lock(cfg.out.resolve()):
+    with store.results_lock(cfg.out):
         return _run(cfg, checkpoints, command)
 
 
@@ -163,7 +158,7 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
                 for delay in cfg.delays:  # d = 0: one file, evaluated under the first execution, reused
                     path = cfg.out / "evals" / cfg.task / f"{result_name(variant, execution, delay, tag)}.json"
                     settings = _settings(cfg, variant, run, gains, execution if delay != 0 else "sync", delay)
-                    report = _cached(path, settings)
+                    report = store.cached_report(path, settings)
                     if report is None:
                         if policy is None:
                             from sril_trl.modules import load_policy
@@ -171,8 +166,7 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
                             policy = load_policy(run, task=cfg.task)
                         report = _evaluate(cfg, policy, variant, execution if delay != 0 else "sync", delay,
                                            run, gains, settings)
-                        path.parent.mkdir(parents=True, exist_ok=True)
-                        atomic_write_json(report, path)
+                        store.save_report(path, report, settings)
                     rows.append(_row(cfg.task, variant, execution, delay, seed, run, report))
     summary = run_summary(command, cfg, rows)
     write_reports(summary, cfg.out)
@@ -181,33 +175,15 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
 
 def _settings(cfg: LatencySweepConfig, variant: str, run: Path, gains, execution: str, delay) -> dict:
     """What decides an evaluation's result besides (variant, execution, delay): checked on reuse."""
-    settings = {"checkpoint": str(run), "episodes": cfg.episodes, "eval_seed": cfg.eval_seed,
-                "max_steps": cfg.max_steps, "gains": None if gains is None else gains.name,
-                "offload": dict(cfg.offload) if ROWS[variant][1] == "sril" else {},
-                "calibration": cfg.calibration and ROWS[variant][1] == "sril"}
-    if execution == "sync" and delay != 0:  # refuses a result of the old sync, which skipped the waited steps
-        settings["sync"] = SYNC_TIMELINE
-    return settings
-
-
-def _cached(path: Path, settings: dict) -> dict | None:
-    if not path.exists():
-        return None
-    try:
-        report = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err}); remove it to evaluate again") from None
-    if report.get("sweep_settings") != settings:
-        raise StaleResultError(
-            f"{path} was made with other settings ({report.get('sweep_settings')}, now {settings}); use another "
-            "--name or remove it"
-        )
-    return report
+    return store.eval_settings(run, episodes=cfg.episodes, eval_seed=cfg.eval_seed, max_steps=cfg.max_steps,
+                               gains=gains, mode=ROWS[variant][1], offload=cfg.offload,
+                               calibration=cfg.calibration, execution=execution, delay=delay)
 
 
 def _evaluate(cfg, policy, variant, execution, delay, run, gains, settings) -> dict:
+    from sril_trl.evaluation.api import evaluate
     from sril_trl.evaluation.calibrate import with_calibration
-    from sril_trl.evaluation.rollout import evaluate, policy_gains
+    from sril_trl.evaluation.rollout import policy_gains
 
     mode = ROWS[variant][1]
     offload = dict(settings["offload"])
@@ -219,7 +195,6 @@ def _evaluate(cfg, policy, variant, execution, delay, run, gains, settings) -> d
                       gains=gains, progress=False, delay=delay, execution=execution, workers=cfg.workers,
                       **offload)
     report["checkpoint"] = str(run)
-    report["sweep_settings"] = settings
     return report
 
 
@@ -231,99 +206,6 @@ def _row(task, variant, execution, delay, seed, run, report) -> dict:
             "checkpoint": str(run), "gains": report["gains"]["name"], "offload": report["offload"], **summary}
 
 
-# ---------------------------------------------------------------------------------------------- reports
-def mean_rows(rows: Sequence[dict]) -> list[dict]:
-    """One row per (task, variant, execution, delay): the means over training seeds (costs over the seeds
-    that have a success), stage rates averaged, episodes summed."""
-    groups: dict = {}
-    for row in rows:
-        groups.setdefault((row["task"], row["variant"], row["execution"], row["delay"]), []).append(row)
-    out = []
-    for (task, variant, execution, delay), picked in groups.items():
-        mean = {"task": task, "variant": variant, "execution": execution, "delay": delay,
-                "seeds": len(picked), "episodes": sum(r["episodes"] for r in picked)}
-        for key in MEAN_FIELDS:
-            values = [r[key] for r in picked if r.get(key) is not None]
-            mean[key] = sum(values) / len(values) if values else None
-        mean["stage_rates"] = {c: sum(r["stage_rates"][c] for r in picked) / len(picked) for c in picked[0]["stage_rates"]}
-        out.append(mean)
-    return out
-
-
-def _fmt(x, spec: str = "{:.2f}") -> str:
-    return "-" if x is None else spec.format(x)
-
-
-def markdown_table(summary: dict) -> str:
-    """Success, stages and costs per executor, execution and delay (means over training seeds)."""
-    means = mean_rows(summary["rows"])
-    lines = []
-    for task in dict.fromkeys(m["task"] for m in means):
-        picked = [m for m in means if m["task"] == task]
-        cols = list(picked[0]["stage_rates"])
-        lines += [f"### {task}", "",
-                  f"| executor | execution | d | success | {' | '.join(cols)} | steps | robot time (s) | loop time (s) "
-                  "| policy calls | held steps | d per call |",
-                  "|---|---|---:|---:|" + "---:|" * len(cols) + "---:|---:|---:|---:|---:|---:|"]
-        for m in picked:
-            stages = " | ".join(f"{100 * m['stage_rates'][c]:.1f}%" for c in cols)
-            lines.append(
-                f"| {ROW_NAMES.get(m['variant'], m['variant'])} | {m['execution']} | {m['delay']} | "
-                f"{_fmt(None if m['success_rate'] is None else 100 * m['success_rate'], '{:.1f}%')} | "
-                f"{stages} | {_fmt(m['steps_mean'], '{:.0f}')} | {_fmt(m['robot_time_s'])} | {_fmt(m['loop_time_s'])} | "
-                f"{_fmt(m['policy_calls_mean'], '{:.0f}')} | {_fmt(m['held_steps_mean'], '{:.0f}')} | "
-                f"{_fmt(m['delay_mean'])} |")
-        n = picked[0]
-        lines += ["", f"({n['episodes']} episodes per row over {n['seeds']} training seed(s); steps, times, calls and "
-                      "held steps are means over successful episodes; d = 0 is the same loop in both executions.)", ""]
-    return "\n".join(lines)
-
-
 def write_reports(summary: dict, out: Path) -> None:
-    out = Path(out)
-    atomic_write_json(summary, out / "summary.json")
-    header = f"Command: `{summary['command']}`\n\nMachine: {summary['machine']}\n\n"
-    (out / "table.md").write_text(header + markdown_table(summary) + "\n")
-    try:
-        plot(summary, out / "success_vs_delay.png")
-    except Exception as err:  # noqa: BLE001 - a plot must not lose the results
-        logger.warning("could not plot: %s", err)
-
-
-def plot(summary: dict, path: Path) -> Path:
-    """Success rate and loop time to success against the delay, one line per executor and execution (a
-    measured delay is a star at its mean delay per call)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    means = mean_rows(summary["rows"])
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    variants = list(dict.fromkeys(m["variant"] for m in means))
-    for m_key in dict.fromkeys((m["task"], m["variant"], m["execution"]) for m in means):
-        task, variant, execution = m_key
-        points = [m for m in means if (m["task"], m["variant"], m["execution"]) == m_key]
-        fixed = sorted((m for m in points if m["delay"] != MEASURED), key=lambda m: m["delay"])
-        color = colors[variants.index(variant) % len(colors)]
-        style, marker = ("-", "o") if execution == "sync" else ("--", "s")
-        label = f"{ROW_NAMES.get(variant, variant)}, {execution}"
-        for ax, key in zip(axes, ("success_rate", "loop_time_s")):
-            ys = [float("nan") if m[key] is None else m[key] for m in fixed]
-            ax.plot([m["delay"] for m in fixed], ys, style, marker=marker, color=color, label=label, alpha=0.85)
-            for m in points:
-                if m["delay"] == MEASURED and m["delay_mean"] is not None and m[key] is not None:
-                    ax.plot([m["delay_mean"]], [m[key]], "*", markersize=12, color=color)
-    axes[0].set(xlabel="inference delay d (control steps)", ylabel="success rate", ylim=(0, 1.05), title="success")
-    axes[1].set(xlabel="inference delay d (control steps)", ylabel="loop time to success (s)",
-                title="loop time (successful episodes)")
-    axes[1].set_ylim(bottom=0)
-    axes[0].legend(fontsize=7, handlelength=3.5)
-    tasks = ", ".join(dict.fromkeys(m["task"] for m in means))
-    fig.suptitle(f"{tasks}: success against inference delay (solid sync, dashed async; star: measured)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    """Write the sweep's ``summary.json``, ``table.md`` and ``success_vs_delay.png`` to ``out``."""
+    store.write_summary(summary, out, latency_table, latency_plot, "success_vs_delay.png")

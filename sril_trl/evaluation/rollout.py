@@ -1,7 +1,12 @@
-"""Seeded evaluation rollouts of a chunk policy through ``TransformedEnv(env, SRILOffload(...))``.
+"""Serial evaluation: seeded rollouts of a chunk policy through ``TransformedEnv(env, SRILOffload(...))``.
+
+The bottom layer of the evaluation: :func:`evaluate` here runs every episode in this process (inside a
+``torch.distributed`` job, every world-size-th one on each rank). :mod:`~sril_trl.evaluation.sharded` runs it on
+several local processes, and :func:`sril_trl.evaluation.evaluate` (:mod:`~sril_trl.evaluation.api`), the public
+entry point, picks one of the two; this module imports neither.
 
 Examples:
-    >>> from sril_trl.evaluation import evaluate
+    >>> from sril_trl.evaluation.rollout import evaluate
     >>> from sril_trl.modules import make_policy
     >>> policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1).eval()
     >>> report = evaluate(policy, "transfer_cube", "act_chunk", episodes=1, max_steps=10, progress=False)
@@ -13,7 +18,6 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -25,6 +29,7 @@ from sril_trl import distributed, keys
 from sril_trl.errors import UserError
 from sril_trl.envs import ServoGains, get_task, make_env
 from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
+from sril_trl.evaluation.rows import VARIANTS
 from sril_trl.transforms.latency import MEASURED
 from sril_trl.transforms.offload import SRILOffload, episode_totals
 
@@ -37,8 +42,6 @@ class EvaluationError(UserError, RuntimeError):
 
 logger = logging.getLogger(__name__)
 
-#: execution mode of SRILOffload for each evaluation variant
-VARIANTS = {"act_chunk": "act_chunk", "act_te": "act_te", "sril": "sril"}
 POLICY_TIME_KEY = keys.POLICY_TIME
 
 
@@ -159,7 +162,7 @@ def evaluate(
     workers: int = 1,
     **offload_kwargs,
 ) -> dict | None:
-    """Evaluate ``policy`` on ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``).
+    """Evaluate ``policy`` on ``episodes`` seeded episodes (seeds ``seed .. seed + episodes - 1``), serially.
 
     ``gains``: the servos (:class:`~sril_trl.envs.control.ServoGains`), default the policy's own
     (``policy.gains``, saved with its checkpoint), else stock. ``feedforward``: see :func:`make_eval_env`.
@@ -175,19 +178,16 @@ def evaluate(
     An episode whose rollout raises fails alone (``error`` in its entry); when every episode raises,
     :class:`EvaluationError` (with the first error) is raised instead of a report.
 
-    Sharded: ``workers=N`` runs the episodes on N local processes
-    (:func:`~sril_trl.evaluation.sharded.evaluate_on_workers`); inside a ``torch.distributed`` job (``torchrun``)
-    every rank calls this, runs every world-size-th seed and rank 0 returns the report of all of them (the
-    others None). Each episode keeps its seed, so the episodes are those of a serial run.
+    Inside a ``torch.distributed`` job (``torchrun``) every rank calls this, runs every world-size-th seed and
+    rank 0 returns the report of all of them (the others None). Each episode keeps its seed, so the episodes
+    are those of a serial run. ``workers`` must be 1 here: local worker processes are
+    :func:`sril_trl.evaluation.evaluate`'s (``workers=N``).
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
     if workers != 1:
-        from sril_trl.evaluation.sharded import evaluate_on_workers
-
-        return evaluate_on_workers(workers, policy, task, variant, episodes=episodes, seed=seed,
-                                   max_steps=max_steps, video=video, progress=progress, gains=gains,
-                                   feedforward=feedforward, **offload_kwargs)
+        raise ValueError(f"rollout.evaluate is serial (workers={workers!r}); sril_trl.evaluation.evaluate runs "
+                         "the episodes on local worker processes")
     task_obj = get_task(task)
     policy_task = getattr(policy, "task", None)
     if policy_task is not None and policy_task != task:
@@ -236,8 +236,3 @@ def evaluate(
         "episodes": [r.to_dict() for r in results],
         "summary": aggregate(results, task_obj.columns),
     }
-
-
-def sweep_cot(policy, task: str, cots: Sequence[float], **kwargs) -> list[dict]:
-    """``evaluate(..., variant="sril", cot=c)`` for each COT (paper Fig. 5)."""
-    return [dict(cot=c, **evaluate(policy, task, "sril", cot=c, **kwargs)["summary"]) for c in cots]

@@ -1,5 +1,8 @@
 """Sharded evaluation: the episodes of one :func:`~sril_trl.evaluation.evaluate` call on several local processes.
 
+The middle layer: each rank runs the serial :func:`sril_trl.evaluation.rollout.evaluate` on its share of the
+seeds; :mod:`~sril_trl.evaluation.api` (the public ``evaluate``) calls :func:`evaluate_on_workers` above it.
+
 ``evaluate(..., workers=N)`` (``sril eval --workers N``, ``sril bench --workers N``) calls
 :func:`evaluate_on_workers`: N ranks started by torch's elastic agent (what ``torchrun --standalone`` runs),
 each running every N-th seed; rank 0 gathers the per-episode results and builds the one report. Each episode
@@ -30,6 +33,7 @@ from __future__ import annotations
 import logging
 
 from sril_trl import distributed, launcher
+from sril_trl.evaluation import rollout
 
 __all__ = ["evaluate_on_workers", "start_method_for", "worker_seeds"]
 
@@ -62,9 +66,8 @@ def _seeds_text(seeds: list[int]) -> str:
 
 
 def _evaluate_rank(policy, task: str, variant: str, kwargs: dict):
-    from sril_trl.evaluation.rollout import evaluate
-
-    return evaluate(policy, task, variant, workers=1, **kwargs)
+    """One rank's share: the serial evaluation (inside the launched job it runs every world-size-th seed)."""
+    return rollout.evaluate(policy, task, variant, **kwargs)
 
 
 def evaluate_on_workers(workers: int, policy, task: str, variant: str, **kwargs) -> dict:

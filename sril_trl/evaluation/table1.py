@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 from sril_trl.data.demos import atomic_write_json
-from sril_trl.evaluation.bench import ROW_NAMES, row_key, row_name
+from sril_trl.evaluation.rows import ROW_NAMES, row_key, row_name
 from sril_trl.evaluation.metrics import wilson_interval
 
 __all__ = ["PAPER_TASKS", "PAPER_VARIANTS", "PAPER_TABLE_I", "paper_cells", "merge_rows", "pooled_cells",

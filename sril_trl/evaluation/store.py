@@ -1,0 +1,181 @@
+"""The results folder of ``sril bench`` and ``sril latency-sweep``: its lock, its result cache, its summary.
+
+Both pipelines cache every evaluation as one JSON under ``<root>/<name>/evals/<task>/`` (so an interrupted
+run resumes), hold the folder's lock while they run (:func:`results_lock`, one
+:func:`~sril_trl.data.lock.output_lock` per folder) and end with the same :func:`write_summary`
+(``summary.json`` from :func:`run_summary`, ``table.md`` and a plot).
+
+The cache rule (:func:`cached_report`): an evaluation JSON carries the settings that made it
+(``"sweep_settings"``, from :func:`eval_settings`: checkpoint, episodes, first seed, episode length, servos,
+the offloading rows' SRILOffload kwargs and whether they use the checkpoint's calibration, the sync
+timeline of a delayed sync evaluation); it is reused only when they equal the settings asked for, never
+because it exists. Otherwise the latency sweep stops with a :class:`StaleResultError` naming the file and both
+settings, and the bench evaluates the row again (logging what differs), overwriting the file. One exception
+keeps committed results readable: a bench evaluation written before the settings were recorded (``legacy=True``,
+the bench's names) has none; it is accepted when what it records itself agrees (its episodes, first seed and
+servos; not its checkpoint path, since benches share their baselines' evaluations).
+
+Examples:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from sril_trl.evaluation.store import StaleResultError, cached_report, eval_settings, save_report
+    >>> path = Path(tempfile.mkdtemp()) / "evals" / "act_te_s0.json"
+    >>> asked = eval_settings("runs/act_s0", episodes=2, eval_seed=100, max_steps=None, gains=None,
+    ...                       mode="act_te", offload={"cot": 0.8}, calibration=True)
+    >>> asked["offload"], asked["calibration"]  # only the offloading rows offload
+    ({}, False)
+    >>> cached_report(path, asked) is None  # nothing cached yet
+    True
+    >>> save_report(path, {"seeds": [100, 101], "episodes": [{}, {}]}, asked)
+    >>> cached_report(path, asked)["seeds"]
+    [100, 101]
+    >>> cached_report(path, {**asked, "episodes": 3})
+    Traceback (most recent call last):
+    ...
+    sril_trl.evaluation.store.StaleResultError: ...act_te_s0.json was made with other settings (...); use another --name or remove it
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import platform
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable, Iterator
+
+import torch
+
+from sril_trl.data.demos import atomic_write_json
+from sril_trl.data.lock import output_lock
+from sril_trl.errors import UserError
+from sril_trl.transforms.latency import SYNC_TIMELINE
+
+__all__ = ["SETTINGS_KEY", "StaleResultError", "eval_settings", "cached_report", "differences", "save_report",
+           "results_lock", "run_summary", "write_summary"]
+
+logger = logging.getLogger(__name__)
+
+#: where an evaluation JSON keeps its settings (the name dates from the latency sweep, which recorded them first)
+SETTINGS_KEY = "sweep_settings"
+
+
+class StaleResultError(UserError, ValueError):
+    """A cached evaluation was made with other settings than the ones asked for."""
+
+
+def eval_settings(checkpoint, *, episodes: int, eval_seed: int, max_steps: int | None, gains, mode: str,
+                  offload: dict, calibration: bool, execution: str = "sync", delay=0) -> dict:
+    """What decides an evaluation's result besides its row (variant, execution, delay): checked on reuse.
+    ``gains``: the servos run on (a :class:`~sril_trl.envs.control.ServoGains`, or None for the checkpoint's
+    own); ``offload`` and ``calibration`` count for the offloading mode (``"sril"``) only."""
+    settings = {"checkpoint": str(checkpoint), "episodes": episodes, "eval_seed": eval_seed,
+                "max_steps": max_steps, "gains": None if gains is None else gains.name,
+                "offload": dict(offload) if mode == "sril" else {},
+                "calibration": calibration and mode == "sril"}
+    if execution == "sync" and delay != 0:  # refuses a result of the old sync, which skipped the waited steps
+        settings["sync"] = SYNC_TIMELINE
+    return settings
+
+
+def _recorded_facts(report: dict, settings: dict) -> tuple[dict, dict]:
+    """(what a settings-less report records of ``settings``, what ``settings`` asks for): the episodes, the
+    first seed (when recorded) and the servos (when recorded and asked for)."""
+    recorded = {"episodes": len(report.get("episodes", ()))}
+    wanted = {"episodes": settings["episodes"]}
+    if report.get("seeds"):
+        recorded["eval_seed"], wanted["eval_seed"] = report["seeds"][0], settings["eval_seed"]
+    if report.get("gains") and settings.get("gains") is not None:
+        recorded["gains"], wanted["gains"] = report["gains"].get("name"), settings["gains"]
+    return recorded, wanted
+
+
+def differences(stored: dict | None, settings: dict) -> str:
+    """What differs between the ``stored`` settings and the ``settings`` asked for, key by key.
+
+    Examples:
+        >>> differences({"episodes": 50, "gains": "high"}, {"episodes": 20, "gains": "high", "max_steps": 9})
+        'episodes: 50 -> 20, max_steps: (none) -> 9'
+    """
+    stored = stored or {}
+    keys = [k for k in dict.fromkeys([*stored, *settings]) if stored.get(k, ...) != settings.get(k, ...)]
+    show = lambda d, k: repr(d[k]) if k in d else "(none)"  # noqa: E731
+    return ", ".join(f"{k}: {show(stored, k)} -> {show(settings, k)}" for k in keys)
+
+
+def cached_report(path: Path, settings: dict, *, legacy: bool = False, stale: str = "raise") -> dict | None:
+    """The evaluation cached at ``path`` if it was made with ``settings`` (None: not cached yet).
+
+    A cached evaluation made with other settings (or, without recorded settings, when ``legacy`` is False or
+    what it records disagrees) is never returned: ``stale="raise"`` (the latency sweep) raises, ``"evaluate"``
+    (the bench) logs what differs and returns None, so that the caller evaluates it again and overwrites it.
+
+    Raises:
+        StaleResultError: it was made with other settings and ``stale`` is ``"raise"``.
+        ValueError: it is not valid JSON.
+    """
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        report = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err}); remove it to evaluate again") from None
+    stored = report.get(SETTINGS_KEY)
+    if stored is None and legacy:
+        recorded, wanted = _recorded_facts(report, settings)
+        stored, settings = (recorded, wanted) if recorded != wanted else (settings, settings)
+    if stored != settings and stale == "evaluate":
+        logger.warning("%s was made with other settings (%s); evaluating it again", path, differences(stored, settings))
+        return None
+    if stored != settings:
+        raise StaleResultError(
+            f"{path} was made with other settings ({stored}, now {settings}); use another --name or remove it"
+        )
+    return report
+
+
+def save_report(path: Path, report: dict, settings: dict) -> None:
+    """Cache ``report`` at ``path`` with the ``settings`` that made it."""
+    report[SETTINGS_KEY] = settings
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(report, path)
+
+
+@contextlib.contextmanager
+def results_lock(*folders) -> Iterator[None]:
+    """Hold the :func:`~sril_trl.data.lock.output_lock` of each folder (``<folder>.lock``; a folder named twice
+    is locked once): a second run writing to any of them is refused."""
+    with contextlib.ExitStack() as stack:
+        for folder in dict.fromkeys(Path(f).resolve() for f in folders):
+            stack.enter_context(output_lock(folder))
+        yield
+
+
+def run_summary(command: str, cfg, rows: list[dict]) -> dict:
+    """A results summary: the command, the machine, the config dataclass ``cfg`` and the ``rows``."""
+    return {
+        "command": command,
+        "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "rows": rows,
+    }
+
+
+def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
+                  plot: Callable[[dict, Path], object] | None = None, plot_name: str = "") -> None:
+    """Write ``out/summary.json``, ``out/table.md`` (the command and the machine, then ``table(summary)``) and,
+    with ``plot``, ``out/<plot_name>`` (a plot that fails is a warning: it must not lose the results)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(summary, out / "summary.json")
+    header = f"Command: `{summary['command']}`\n\nMachine: {summary['machine']}\n\n"
+    (out / "table.md").write_text(header + table(summary) + "\n")
+    if plot is None:
+        return
+    try:
+        plot(summary, out / plot_name)
+    except Exception as err:  # noqa: BLE001 - a plot must not lose the results
+        logger.warning("could not plot: %s", err)
