@@ -12,7 +12,7 @@ import torch
 
 from sril_trl.cli import build_parser, main
 from sril_trl.data import save_demos
-from sril_trl.data.lock import lock_path
+from sril_trl.files.lock import lock_path
 from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.errors import DataIntegrityError
 from sril_trl.modules import load_checkpoint, make_policy, policy_checkpoint, save_checkpoint

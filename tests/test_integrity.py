@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 
 from sril_trl.data import export_act_hdf5, load_demos, load_episodes, load_meta, save_demos, verify_dataset
-from sril_trl.data.lock import lock_path, output_lock
+from sril_trl.files.lock import lock_path, output_lock
 from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.errors import DataIntegrityError, LockedError, NonFiniteError
 from sril_trl.modules import load_checkpoint, load_policy, make_policy, policy_checkpoint, save_checkpoint
@@ -212,7 +212,7 @@ def test_a_full_disk_while_saving_a_dataset_keeps_the_old_one(dataset, monkeypat
 
 
 def test_orphans_of_killed_writers_are_removed(dataset, tmp_path):
-    from sril_trl.data.lock import write_owner
+    from sril_trl.files.lock import write_owner
 
     target = tmp_path / "new"
     dead, alive, legacy, recent = (tmp_path / f".new.{n}.writing" for n in ("dead0000", "live0000", "old00000", "now00000"))

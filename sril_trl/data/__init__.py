@@ -8,7 +8,7 @@ from sril_trl.data.demos import (  # noqa: F401
     split_episodes,
     verify_dataset,
 )
-from sril_trl.data.lock import output_lock  # noqa: F401
+from sril_trl.files.lock import output_lock  # noqa: F401
 
 __all__ = [
     "episode_lengths",

@@ -47,8 +47,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from sril_trl import keys
-from sril_trl.data.lock import remove_orphans, write_owner
-from sril_trl.data.writes import (  # atomic_write_json, write_error, write_memmap: re-exported
+from sril_trl.files.lock import remove_orphans, write_owner
+from sril_trl.files.writes import (  # atomic_write_json, write_error, write_memmap: re-exported
     _check_free_space, _json_default, _nbytes, atomic_write_json, write_error, write_memmap)
 from sril_trl.errors import DataIntegrityError
 
@@ -123,7 +123,7 @@ def save_demos(
     """Write flat TED steps and their metadata to ``path`` atomically; returns the metadata written.
 
     The steps go to a temporary sibling ``.NAME.ID.writing`` renamed to ``path`` when complete (temporary
-    folders left by killed writers are removed first, :func:`~sril_trl.data.lock.remove_orphans`). A full
+    folders left by killed writers are removed first, :func:`~sril_trl.files.lock.remove_orphans`). A full
     disk is a :class:`~sril_trl.errors.WriteError` naming ``path``, the partial files removed and an existing
     dataset at ``path`` unchanged.
     """

@@ -3,7 +3,7 @@
 Each attempt ``j`` draws its object poses from seed ``seed + j``; a replay that fails is discarded (ACT's
 rule), so ``episodes`` successful demos take ``attempts >= episodes`` tries. Finished episodes are kept in
 ``<out>.partial/`` as they come; an interrupted run resumes from there, and the dataset itself appears at
-``<out>`` only when complete. A recording holds the lock ``<out>.lock`` (:func:`~sril_trl.data.lock.output_lock`):
+``<out>`` only when complete. A recording holds the lock ``<out>.lock`` (:func:`~sril_trl.files.lock.output_lock`):
 a second writer of the same ``out`` is refused. Resuming with fewer ``episodes`` than the partial folder
 holds keeps the first ``episodes`` ones: the metadata (seeds, attempts, failed seeds, success rate) then
 describes the attempts up to the last kept episode only.
@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from sril_trl import keys
 from sril_trl.data.demos import atomic_write_json, save_demos, write_error, write_memmap
-from sril_trl.data.lock import output_lock, remove_orphans
+from sril_trl.files.lock import output_lock, remove_orphans
 from sril_trl.errors import WriteError
 
 __all__ = ["record_demos"]

@@ -2,7 +2,7 @@
 
 Both pipelines cache every evaluation as one JSON under ``<root>/<name>/evals/<task>/`` (so an interrupted
 run resumes), hold the folder's lock while they run (:func:`results_lock`, one
-:func:`~sril_trl.data.lock.output_lock` per folder) and end with the same :func:`write_summary`
+:func:`~sril_trl.files.lock.output_lock` per folder) and end with the same :func:`write_summary`
 (``summary.json`` from :func:`run_summary`, ``table.md`` and a plot).
 
 The cache rule (:func:`cached_report`): an evaluation JSON carries the settings that made it
@@ -48,7 +48,7 @@ from typing import Callable, Iterator
 import torch
 
 from sril_trl.data.demos import atomic_write_json
-from sril_trl.data.lock import output_lock
+from sril_trl.files.lock import output_lock
 from sril_trl.errors import UserError
 from sril_trl.transforms.latency import SYNC_TIMELINE
 
@@ -146,7 +146,7 @@ def save_report(path: Path, report: dict, settings: dict) -> None:
 
 @contextlib.contextmanager
 def results_lock(*folders) -> Iterator[None]:
-    """Hold the :func:`~sril_trl.data.lock.output_lock` of each folder (``<folder>.lock``; a folder named twice
+    """Hold the :func:`~sril_trl.files.lock.output_lock` of each folder (``<folder>.lock``; a folder named twice
     is locked once): a second run writing to any of them is refused."""
     with contextlib.ExitStack() as stack:
         for folder in dict.fromkeys(Path(f).resolve() for f in folders):

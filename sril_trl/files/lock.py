@@ -12,7 +12,7 @@ by a signal, or one that died of a full disk), so a later run never leaves them 
 
 Examples:
     >>> import tempfile, os
-    >>> from sril_trl.data.lock import output_lock
+    >>> from sril_trl.files.lock import output_lock
     >>> out = os.path.join(tempfile.mkdtemp(), "demos")
     >>> with output_lock(out) as lock:
     ...     with output_lock(out):
