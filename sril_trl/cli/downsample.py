@@ -73,14 +73,15 @@ def spam_from_args(args: argparse.Namespace, *, prefix: str = "") -> SPAMDownsam
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "downsample",
-        help="accelerate a demo dataset (SPAM, stride, entropy-guided)",
+        help="accelerate a demo dataset (SPAM, stride, entropy-guided, pause removal)",
         description="Accelerate a recorded demo dataset into a new dataset: SPAM (SRIL eq. 4-8), every N-th "
         "target, or entropy-guided (DemoSpeedup-style, with an ACT proxy checkpoint).",
     )
     parser.add_argument("--data", required=True, type=Path, help="source dataset directory")
     parser.add_argument("--out", required=True, type=Path, help="output dataset directory")
     parser.add_argument("--method", default="spam",
-                        help="spam, strideN (e.g. stride3) or entropy (default: %(default)s)")
+                        help="spam, strideN (e.g. stride3), entropy, idle (pause removal) or stages joined by + "
+                        "(idle+stride3: pauses removed, then every 3rd remaining step) (default: %(default)s)")
     parser.add_argument("--proxy", default=None, help="entropy: ACT run dir trained on the raw demos")
     parser.add_argument("--plot", type=Path, default=None,
                         help="save a Fig.2-style PNG of the first episode's SPAM profile here")

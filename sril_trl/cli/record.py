@@ -1,4 +1,13 @@
-"""``sril record``: scripted demonstrations into an on-disk dataset."""
+"""``sril record``: scripted demonstrations into an on-disk dataset; ``--style human``: human-style ones
+(slower, pausing, hesitant: :func:`sril_trl.data.human_style.record_human_style_demos`).
+
+Examples:
+    >>> from sril_trl.cli import build_parser
+    >>> args = build_parser().parse_args(["record", "--task", "transfer_cube", "--out", "d", "--style", "human",
+    ...                                   "--slowdown", "2", "--pauses", "0,2"])
+    >>> args.style, args.slowdown, args.pauses
+    ('human', 2.0, (0, 2))
+"""
 from __future__ import annotations
 
 import logging
@@ -23,6 +32,12 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    p.add_argument("--style", choices=("expert", "human"), default="expert",
+                   help="expert: the scripted demos as they are; human: slowed down, with pauses and hesitations "
+                   "(default: %(default)s)")
+    p.add_argument("--slowdown", type=float, default=1.5, help="human style: mean slow-down factor (1.5)")
+    p.add_argument("--pauses", type=_int_range, default=(1, 3), metavar="LO,HI",
+                   help="human style: pauses per demo, drawn in LO..HI (default 1,3)")
     add_gains_argument(p, help_text="servos the joint replays run on: stock, high, firm or arm=A,gripper=G,damping=D,"
                        "force=F (default: %(default)s)")
     p.add_argument(
@@ -34,9 +49,41 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _int_range(text: str) -> tuple[int, int]:
+    import argparse
+
+    try:
+        parts = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        parts = ()
+    if len(parts) not in (1, 2) or min(parts) < 0 or parts[0] > parts[-1]:
+        raise argparse.ArgumentTypeError(f"expected N or LO,HI with 0 <= LO <= HI, got {text!r}")
+    return (parts[0], parts[-1])
+
+
+def _record_human(args):
+    from sril_trl.data.human_style import record_human_style_demos
+
+    if args.max_steps is not None or args.spam_out:
+        raise ValueError("--style human takes neither --max-steps nor --spam-out (downsample the dataset "
+                         "afterwards with `sril downsample --method idle+stride3`)")
+    meta = record_human_style_demos(
+        args.task, args.episodes, args.out, slowdown=args.slowdown, pauses=args.pauses, seed=args.seed,
+        obs=args.obs, cameras=tuple(c for c in args.cameras.split(",") if c), image_size=args.image_size,
+        gains=args.gains, overwrite=args.overwrite,
+    )
+    print(f"{args.out}: {meta['episodes']} human-style demos of {args.task}, mean "
+          f"{meta['human_style']['mean_length'] * meta['dt']:.1f} s (expert "
+          f"{meta['human_style']['mean_expert_length'] * meta['dt']:.1f} s), {meta['episodes']}/{meta['attempts']} "
+          "replays succeeded")
+    return 0
+
+
 def run(args) -> int:
     from sril_trl.data import record_demos
 
+    if args.style == "human":
+        return _record_human(args)
     meta = record_demos(
         args.task,
         args.episodes,

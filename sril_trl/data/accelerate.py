@@ -2,7 +2,10 @@
 
 Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
 ``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"entropy"`` (entropy-guided, in the manner of
-DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos). :func:`downsample_dataset` writes the
+DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos), ``"idle"`` (pause removal,
+:class:`~sril_trl.transforms.idle.IdleRemoval`, with ``idle`` parameters), and stages joined by ``+``
+(``"idle+stride3"``: pauses removed first, then every third remaining step,
+:class:`~sril_trl.transforms.idle.ChainDownsample`). :func:`downsample_dataset` writes the
 result as a new dataset, optionally re-simulated on chosen servos (the observations a faster execution
 really produces, replays that fail dropped), with the method, its parameters, the kept fraction and the
 servos in ``meta.json``.
@@ -13,10 +16,12 @@ Examples:
     StrideDownsample(stride=3, fd=50.0)
     >>> make_accelerator("spam", spam={"fm": 5.0}).fm
     5.0
+    >>> make_accelerator("idle+stride3").params()["stages"][1]
+    {'method': 'stride', 'fd': 50.0, 'stride': 3}
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'strideN' (N >= 1) or 'entropy'
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'strideN' (N >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -35,7 +40,7 @@ __all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "ACCEL
 
 logger = logging.getLogger(__name__)
 
-ACCELERATION_METHODS = ("spam", "strideN", "entropy")
+ACCELERATION_METHODS = ("spam", "strideN", "entropy", "idle", "idle+strideN")
 
 
 def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
@@ -56,8 +61,21 @@ def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
 
 
 def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entropy: dict | None = None,
-                     samples: int = 16, seed: int = 0) -> EpisodeDownsample:
-    """The (unfitted) transform of ``method``; ``proxy``: the ACT run (or policy) of ``"entropy"``."""
+                     samples: int = 16, seed: int = 0, idle: dict | None = None) -> EpisodeDownsample:
+    """The (unfitted) transform of ``method``; ``proxy``: the ACT run (or policy) of ``"entropy"``; ``idle``:
+    :class:`~sril_trl.transforms.idle.IdleRemoval` parameters."""
+    if isinstance(method, str) and "+" in method:
+        from sril_trl.transforms.idle import ChainDownsample
+
+        stages = method.split("+")
+        if "" in stages or any("+" in s for s in stages):
+            raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
+        return ChainDownsample(*(make_accelerator(s, spam=spam, proxy=proxy, entropy=entropy, samples=samples,
+                                                  seed=seed, idle=idle) for s in stages))
+    if method == "idle":
+        from sril_trl.transforms.idle import IdleRemoval
+
+        return IdleRemoval(**(idle or {}))
     if method == "spam":
         return SPAMDownsample(**(spam or {}))
     match = re.fullmatch(r"stride(\d+)", method)
@@ -67,7 +85,10 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
         if proxy is None:
             raise ValueError("entropy-guided acceleration needs a proxy ACT checkpoint (proxy=RUN, --proxy RUN)")
         return EntropyDownsample(act_proxy_sampler(proxy, samples=samples, seed=seed), **(entropy or {}))
-    raise ValueError(f"unknown demo acceleration {method!r}; expected 'spam', 'strideN' (N >= 1) or 'entropy'")
+    raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
+
+
+_EXPECTED = "expected 'spam', 'strideN' (N >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')"
 
 
 def downsample_dataset(
@@ -88,7 +109,7 @@ def downsample_dataset(
     """
     if Path(out).resolve() == Path(data_dir).resolve():
         raise ValueError("the output dataset must differ from the source (--out equals --data)")
-    from sril_trl.data.lock import output_lock
+    from sril_trl.files.lock import output_lock
 
     with output_lock(out):
         return _downsample(Path(data_dir), Path(out), method, plot=plot, overwrite=overwrite,
