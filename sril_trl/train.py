@@ -41,9 +41,9 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -53,12 +53,11 @@ from sril_trl import distributed, keys
 from sril_trl.data.chunks import (ChunkDataset, check_dataset, check_finite, episode_segments, load_source,
                                   split_episodes)
 from sril_trl.data.demos import atomic_write_json, check_task, dataset_fingerprint, write_error
-from sril_trl.data.lock import output_lock
+from sril_trl.files.lock import output_lock
 from sril_trl.errors import NonFiniteError, WriteError
 from sril_trl.envs.control import ServoGains
 from sril_trl.modules import (
     CHECKPOINT_NAME,
-    PAPER_CONFIG,
     PRESETS,
     TOTAL_LOSS_KEYS,
     ChunkPolicy,
@@ -70,99 +69,15 @@ from sril_trl.modules import (
     save_checkpoint,
     total_loss,
 )
+from sril_trl.modules.config import PolicyConfig
 from sril_trl.modules.normalization import STATE_KEYS, TARGET_KEYS
+from sril_trl.train_config import TrainConfig
 
-#: ChunkDataset, episode_segments and check_finite live in sril_trl.data.chunks (re-exported here)
+#: ChunkDataset, episode_segments and check_finite live in sril_trl.data.chunks, TrainConfig in
+#: sril_trl.train_config (re-exported here)
 __all__ = ["TrainConfig", "ChunkDataset", "train", "episode_segments", "check_finite"]
 
 logger = logging.getLogger(__name__)
-
-@dataclass
-class TrainConfig:
-    """Training configuration (every field has a CLI flag of ``sril train``).
-
-    Args:
-        data: dataset directory (``sril_trl.data.load_demos``) or an in-memory flat TED tensordict.
-        preset, obs: policy preset (``"sril"``/``"act"``/``"diffusion"``) and observation mode
-            (``"state"``/``"pixels"``).
-        out: run directory (checkpoints, ``log.json``, ``config.json``).
-        steps: total optimizer steps (a resumed run continues up to it).
-        chunk_size, d_model: K and the transformer width (default 100 and 256, or the paper's with ``paper``).
-        policy: further ``make_policy`` kwargs (nheads, enc_layers, backbone, cameras, image_size, ...).
-        paper: start from ``PAPER_CONFIG`` (ResNet34, d_model 512, 480x640, K = 100).
-        lr, lr_backbone (default: lr), weight_decay, grad_clip: AdamW and gradient-norm clipping.
-        val_episodes: episodes held out for validation (0: none); val_samples: at most this many
-            fixed validation start steps (evenly spaced).
-        eval_every, ckpt_every, log_every: periods in steps.
-        save_at: steps at which a copy of the weights is kept as its own run folder, ``RUN/steps/<step>``
-            (``checkpoint.pt`` + ``config.json``, loadable by ``load_policy`` and ``sril eval --run``): the
-            points of a learning curve from one training. Each must be in ``1..steps``.
-        task: the task name saved in the checkpoint (default: the dataset's meta.json).
-        gains: the servos the policy is meant to run on, saved in the checkpoint (a preset name or a
-            mapping, :class:`~sril_trl.envs.control.ServoGains`; default: the dataset's ``"gains"``, i.e. the
-            servos its demonstrations were recorded or re-simulated with, else ``"stock"``).
-        device: torch device; progress: show a tqdm bar; resume: continue ``out/checkpoint.pt``.
-        allow_data_change: let ``resume`` continue on a dataset other than the checkpoint's (by default a
-            dataset whose content differs from the one recorded in the checkpoint, ``data_fingerprint``, is
-            refused); the checkpoint then records the new one.
-        threads: torch intra-op threads while training (``torch.set_num_threads``; default: the current
-            count, ``sril`` sets 1). The count is saved in the checkpoint and reused on ``resume``, since a
-            bit-exact resume needs the same one (a different explicit value is used with a warning).
-    """
-
-    data: Any = None
-    preset: str = "sril"
-    obs: str = "state"
-    out: str = "runs/train"
-    steps: int = 2000
-    batch_size: int = 8
-    lr: float = 1e-4
-    lr_backbone: float | None = None
-    weight_decay: float = 1e-4
-    grad_clip: float = 10.0
-    chunk_size: int | None = None
-    d_model: int | None = None
-    policy: dict = field(default_factory=dict)
-    paper: bool = False
-    val_episodes: int = 1
-    val_samples: int = 256
-    eval_every: int = 200
-    ckpt_every: int = 500
-    log_every: int = 20
-    save_at: Sequence[int] = ()
-    seed: int = 0
-    task: str | None = None
-    gains: Any = None
-    device: str = "cpu"
-    progress: bool = True
-    resume: bool = False
-    threads: int | None = None
-    allow_data_change: bool = False
-
-    def policy_kwargs(self) -> dict:
-        kwargs = dict(PAPER_CONFIG) if self.paper else {}
-        kwargs.update(obs=self.obs)
-        kwargs.setdefault("chunk_size", 100)
-        kwargs.setdefault("d_model", 256)
-        if self.chunk_size is not None:
-            kwargs["chunk_size"] = self.chunk_size
-        if self.d_model is not None:
-            kwargs["d_model"] = self.d_model
-        kwargs.update(self.policy)
-        return kwargs
-
-    def to_json(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if not isinstance(d["data"], (str, os.PathLike, type(None))):
-            d["data"] = f"<in-memory {type(d['data']).__name__}>"
-        elif d["data"] is not None:
-            d["data"] = str(d["data"])
-        d["policy"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["policy"].items()}
-        d["save_at"] = [int(x) for x in d["save_at"]]
-        if isinstance(d["gains"], ServoGains):
-            d["gains"] = d["gains"].to_dict()
-        return d
-
 
 # -- training -----------------------------------------------------------------------------------------
 
@@ -251,7 +166,7 @@ def _check_resume_data(cfg: TrainConfig, resumed: dict, ckpt_path: Path, data_di
 def train(config: TrainConfig | dict, *, data=None) -> Path:
     """Train a chunk policy; returns the path of the final ``RUN/checkpoint.pt``.
 
-    The run directory is locked while training (``RUN.lock``, :func:`~sril_trl.data.lock.output_lock`).
+    The run directory is locked while training (``RUN.lock``, :func:`~sril_trl.files.lock.output_lock`).
     The dataset is checked first: its metadata against its checksum and its files against their recorded sizes
     (read-only), its task (a known one, whose ``env_state`` and ``action`` sizes the data has,
     :func:`~sril_trl.data.demos.check_task`) against ``config.task``, its floating entries for NaN/inf
@@ -476,7 +391,8 @@ class _TrainingRun:
         if resumed is not None:
             sampling = {k: data.policy_kwargs[k] for k in INFERENCE_ONLY_KWARGS
                         if data.policy_kwargs.get(k) is not None}
-            policy = make_policy(**{**resumed["config"], **sampling}, stats=TensorDict(resumed["stats"]))
+            stored = PolicyConfig.from_dict({**resumed["config"], **sampling})
+            policy = make_policy(stored, stats=TensorDict(resumed["stats"]))
             policy.load_state_dict(resumed["state_dict"])
             return policy
         flat = data.flat

@@ -4,10 +4,17 @@ from __future__ import annotations
 import shlex
 import sys
 
-from sril_trl.cli.common import comma_list, json_object, parse_image_size, positive_int
+from sril_trl.cli.common import comma_list, json_object, positive_int
+from sril_trl.cli.train import POLICY_FLAGS, add_policy_arguments, policy_arguments
+from sril_trl.modules.config import PolicyConfig, field_default
 
 _ints = comma_list(int, "the list")
 _strs = comma_list(str, "the list")
+
+#: BenchConfig's own policy fields (flags with its defaults); the other policy flags (spelled as ``sril train``'s)
+#: go into BenchConfig.policy, over --policy's JSON
+_CONFIG_FLAGS = ("obs", "chunk_size", "d_model", "cameras", "image_size")
+_SHARED_FLAGS = tuple(f for f in POLICY_FLAGS if f not in _CONFIG_FLAGS)
 
 
 def register(sub) -> None:
@@ -15,10 +22,6 @@ def register(sub) -> None:
     p.add_argument("--name", default="bench", help="results go to <root>/<name>")
     p.add_argument("--tasks", type=_strs, default=["transfer_cube"])
     p.add_argument("--variants", type=_strs, default=["act_chunk", "act_te", "sril_no_sil", "sril"])
-    p.add_argument("--obs", choices=("state", "pixels"), default="state")
-    p.add_argument("--cameras", type=_strs, default=["top"], help="cameras (pixels)")
-    p.add_argument("--image-size", type=parse_image_size, default=(120, 160), metavar="HxW",
-                   help="recorded and trained image size (pixels)")
     p.add_argument("--train-seeds", type=_ints, default=[0])
     p.add_argument("--demos", type=positive_int, default=50, help="recorded demos per task")
     p.add_argument("--episodes", type=positive_int, default=50, help="evaluation episodes per row")
@@ -28,9 +31,8 @@ def register(sub) -> None:
     p.add_argument("--steps", type=positive_int, default=2000, help="training steps per policy")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--chunk-size", type=int, default=100)
-    p.add_argument("--d-model", type=int, default=256)
-    p.add_argument("--policy", type=json_object, default={}, help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\'')
+    p.add_argument("--policy", type=json_object, default={},
+                   help='JSON make_policy kwargs, e.g. \'{"enc_layers": 2}\' (the policy flags below override it)')
     p.add_argument("--diffusion", type=json_object, default={},
                    help='JSON training overrides for the diffusion rows, e.g. \'{"steps": 18000, "batch_size": 32, '
                         '"policy": {"dec_layers": 4}}\'')
@@ -57,23 +59,33 @@ def register(sub) -> None:
                    "(the same tensors as one after the other; at most one per core)")
     p.add_argument("--root", default="benchmarks/results")
     p.add_argument("--cache", default="runs/bench", help="datasets and checkpoints")
+    _add_policy_flags(p)
     p.set_defaults(func=run)
+
+
+def _add_policy_flags(p) -> None:
+    """The policy flags: BenchConfig's own with its defaults (PolicyConfig's), the shared ones unset."""
+    defaults = {k: field_default(PolicyConfig, k) for k in _CONFIG_FLAGS}
+    defaults["cameras"] = list(defaults["cameras"])  # as the comma-list flag gave it
+    add_policy_arguments(p, only=POLICY_FLAGS, defaults=defaults)
 
 
 def config_from_args(args):
     from sril_trl.evaluation.bench import BenchConfig
 
+    settings = policy_arguments(args)
+    shared = {k: v for k, v in settings.items() if k in _SHARED_FLAGS}
     return BenchConfig(
-        name=args.name, tasks=args.tasks, variants=args.variants, obs=args.obs, train_seeds=args.train_seeds,
+        name=args.name, tasks=args.tasks, variants=args.variants, obs=settings["obs"], train_seeds=args.train_seeds,
         demos=args.demos, episodes=args.episodes, eval_seed=args.eval_seed, max_steps=args.max_steps,
         steps=args.steps,
-        batch_size=args.batch_size, lr=args.lr, chunk_size=args.chunk_size, d_model=args.d_model,
-        policy=args.policy, diffusion=args.diffusion, spam=args.spam, resimulate=args.resimulate,
+        batch_size=args.batch_size, lr=args.lr, chunk_size=settings["chunk_size"], d_model=settings["d_model"],
+        policy={**args.policy, **shared}, diffusion=args.diffusion, spam=args.spam, resimulate=args.resimulate,
         downsample=args.downsample, gains=[g.replace(";", ",") for g in args.gains],
         sril_gains=None if args.sril_gains is None else [g.replace(";", ",") for g in args.sril_gains],
         calibrate=args.calibrate,
         calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
-        root=args.root, cache=args.cache, cameras=args.cameras, image_size=args.image_size,
+        root=args.root, cache=args.cache, cameras=settings["cameras"], image_size=settings["image_size"],
         workers=args.workers, train_jobs=args.train_jobs,
     )
 

@@ -73,11 +73,15 @@ def delay_type(text: str) -> int | str:
 
 def add_latency_arguments(parser: argparse.ArgumentParser) -> None:
     """``--delay`` and ``--execution`` (SRILOffload's inference latency, sril_trl.transforms.latency)."""
+    from sril_trl.modules.config import field_default
+    from sril_trl.transforms.offload_config import OffloadConfig
+
     g = parser.add_argument_group("inference latency (sril_trl.transforms.latency)")
-    g.add_argument("--delay", type=delay_type, default=0,
+    execution = OffloadConfig.__dataclass_fields__["execution"]
+    g.add_argument("--delay", type=delay_type, default=field_default(OffloadConfig, "delay"),
                    help="control steps between the observation a call sees and its chunk's arrival: an int >= 0, or "
                    "'measured' (ceil(call time / DT) - 1 per call) (default: 0, the world waits for the policy)")
-    g.add_argument("--execution", choices=("sync", "async"), default="sync",
+    g.add_argument("--execution", choices=execution.metadata["choices"], default=execution.default,
                    help="during the delay: sync holds the last command and then starts the chunk from its first action "
                    "(the blocking loop), async executes the chunks already received (default: sync; the same "
                    "for --delay 0)")

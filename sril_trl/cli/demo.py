@@ -15,9 +15,14 @@ import shlex
 import sys
 
 from sril_trl.cli.common import positive_int
+from sril_trl.cli.train import add_policy_arguments, policy_arguments
 
 #: small settings that train in a few minutes each on 2 CPU cores (the benchmark's CPU config)
 DEMO_POLICY = {"nheads": 4, "enc_layers": 2, "ff_dim": 256}
+#: the demo's K and transformer width
+DEMO_SIZES = {"chunk_size": 50, "d_model": 128}
+#: the policy flags of ``sril demo`` (spelled as ``sril train``'s), with the demo's defaults
+DEMO_FLAGS = ("chunk_size", "d_model", "nheads", "enc_layers", "dec_layers", "ff_dim", "dropout")
 
 
 def register(sub) -> None:
@@ -38,12 +43,14 @@ def register(sub) -> None:
     p.add_argument("--jobs", type=positive_int, default=None,
                    help="processes: checkpoints trained side by side and evaluation workers (default: 2, or 1 "
                    "on a one-core machine)")
+    add_policy_arguments(p, only=DEMO_FLAGS, defaults={**DEMO_SIZES, **DEMO_POLICY})
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from sril_trl import launcher
-    from sril_trl.evaluation.bench import BenchConfig, markdown_table, run_bench
+    from sril_trl.evaluation.bench import BenchConfig, run_bench
+    from sril_trl.evaluation.report import bench_table
 
     jobs = args.jobs or min(2, launcher.available_processes())
 
@@ -52,15 +59,17 @@ def run(args) -> int:
     else:
         gains = ["stock"] + ([args.sril_gains] if args.sril_gains != "stock" else [])
         fast = dict(downsample=[args.downsample], gains=gains, sril_gains=[args.sril_gains], resimulate=True)
+    policy = policy_arguments(args, only=DEMO_FLAGS)
+    sizes = {k: policy.pop(k) for k in DEMO_SIZES}
     net = args.net or ("sril" if args.paper_spam else "act")
     srils = ["sril_act_no_sil", "sril_act"] if net == "act" else ["sril_no_sil", "sril"]
     cfg = BenchConfig(
         name="demo", tasks=[args.task], demos=args.demos, episodes=args.episodes, steps=args.steps, **fast,
         variants=["act_chunk", "act_te", *srils],
-        batch_size=16, lr=3e-4, chunk_size=50, d_model=128, policy=dict(DEMO_POLICY),
+        batch_size=16, lr=3e-4, **sizes, policy=policy,
         root=args.out, cache=args.out, train_jobs=jobs, workers=jobs,
     )
     summary = run_bench(cfg, command="sril " + shlex.join(sys.argv[1:]))
-    print(markdown_table(summary))
+    print(bench_table(summary))
     print(f"results: {cfg.out}/summary.json, {cfg.out}/table.md")
     return 0

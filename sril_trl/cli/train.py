@@ -14,22 +14,37 @@ import argparse
 import logging
 
 from sril_trl.cli.common import add_gains_argument, comma_list, positive_int
+from sril_trl.cli.config_args import add_config_arguments, config_kwargs
 from sril_trl.errors import UserError
 from sril_trl.modules import CHECKPOINT_NAME
+from sril_trl.modules.config import PRESETS, ACTConfig, DiffusionConfig, PolicyConfig
 
 logger = logging.getLogger(__name__)
 
-#: CLI dest -> make_policy kwarg (passed in TrainConfig.policy when given)
-_POLICY_ARGS = {
-    "nheads": "nheads", "enc_layers": "enc_layers", "dec_layers": "dec_layers", "ff_dim": "ff_dim",
-    "dropout": "dropout", "backbone": "backbone", "cameras": "cameras", "image_size": "image_size",
-    "kl_weight": "kl_weight", "pretrained_backbone": "pretrained_backbone",
-    "sampler": "sampler", "inference_steps": "inference_steps",
-}
+#: the policy configs whose fields are ``sril train``'s policy flags (every preset's settings)
+POLICY_CONFIGS = (PolicyConfig, ACTConfig, DiffusionConfig)
+#: the policy fields with a flag: ``obs``, ``chunk_size`` and ``d_model`` go to the TrainConfig fields of those
+#: names, the others into ``TrainConfig.policy`` when given
+POLICY_FLAGS = ("obs", "chunk_size", "d_model", "nheads", "enc_layers", "dec_layers", "ff_dim", "dropout", "backbone",
+                "cameras", "image_size", "kl_weight", "pretrained_backbone", "sampler", "inference_steps")
+#: the policy fields set by TrainConfig fields of their own
+_TRAIN_POLICY_FIELDS = ("obs", "chunk_size", "d_model")
 #: CLI dest -> TrainConfig field
-_TRAIN_ARGS = ("data", "preset", "obs", "out", "steps", "batch_size", "lr", "lr_backbone", "weight_decay",
-               "grad_clip", "chunk_size", "d_model", "paper", "val_episodes", "val_samples", "eval_every",
+_TRAIN_ARGS = ("data", "preset", "out", "steps", "batch_size", "lr", "lr_backbone", "weight_decay",
+               "grad_clip", "paper", "val_episodes", "val_samples", "eval_every",
                "ckpt_every", "log_every", "save_at", "seed", "task", "gains", "device")
+
+
+def add_policy_arguments(p, *, only=POLICY_FLAGS, defaults=None, default_text=None) -> list[str]:
+    """The policy flags (``--nheads``, ``--enc-layers``, ``--image-size HxW``, ...), derived from the policy
+    configs' fields (:mod:`sril_trl.modules.config`), in a group; returns their dests."""
+    group = p.add_argument_group("policy settings (sril_trl.modules.config)")
+    return add_config_arguments(group, POLICY_CONFIGS, only=only, defaults=defaults, default_text=default_text)
+
+
+def policy_arguments(args, *, only=POLICY_FLAGS) -> dict:
+    """The policy settings given on the command line (see :func:`add_policy_arguments`)."""
+    return config_kwargs(args, POLICY_CONFIGS, only=only)
 
 
 def register(subparsers) -> None:
@@ -39,8 +54,7 @@ def register(subparsers) -> None:
                     "RUN/best.pt and RUN/log.json.",
     )
     p.add_argument("--data", help="dataset directory (sril record); with --resume default: the run's")
-    p.add_argument("--preset", choices=("sril", "act", "diffusion"), help="policy preset (default sril)")
-    p.add_argument("--obs", choices=("state", "pixels"), help="observation mode (default state)")
+    p.add_argument("--preset", choices=PRESETS, help="policy preset (default sril)")
     p.add_argument("--out", default="runs/train", help="run directory (default runs/train)")
     p.add_argument("--resume", action="store_true", help=f"continue from OUT/{CHECKPOINT_NAME}")
     p.add_argument("--allow-data-change", action="store_true",
@@ -54,20 +68,7 @@ def register(subparsers) -> None:
     p.add_argument("--lr-backbone", type=float, help="backbone learning rate (default: --lr)")
     p.add_argument("--weight-decay", type=float, help="AdamW weight decay (default 1e-4)")
     p.add_argument("--grad-clip", type=float, help="gradient-norm clip (default 10)")
-    p.add_argument("--chunk-size", type=int, help="K (default 100)")
-    p.add_argument("--d-model", type=int, help="transformer width (default 256)")
-    p.add_argument("--nheads", type=int, help="attention heads (default 8)")
-    p.add_argument("--enc-layers", type=int, help="encoder layers (default 4)")
-    p.add_argument("--dec-layers", type=int, help="decoder layers (default 1; diffusion: 4)")
-    p.add_argument("--ff-dim", type=int, help="feed-forward width (default 4 x d-model)")
-    p.add_argument("--dropout", type=float, help="default 0.1")
-    p.add_argument("--backbone", choices=("resnet18", "resnet34"), help="pixels (default resnet18)")
-    p.add_argument("--pretrained-backbone", help="local torchvision ResNet state dict (.pt)")
-    p.add_argument("--cameras", nargs="+", help="cameras (pixels; default: the dataset's)")
-    p.add_argument("--image-size", nargs="+", metavar="HxW",
-                   help="backbone input size (default 120x160; the older form H W is accepted too)")
-    p.add_argument("--kl-weight", type=float, help="act preset KL weight (default 10)")
-    add_sampler_arguments(p)
+    add_policy_arguments(p, default_text={"cameras": "the dataset's"})
     p.add_argument("--val-episodes", type=int, help="held-out validation episodes (default 1)")
     p.add_argument("--val-samples", type=int, help="max validation start steps (default 256)")
     p.add_argument("--eval-every", type=int, help="validation period in steps (default 200)")
@@ -91,10 +92,7 @@ def register(subparsers) -> None:
 
 def add_sampler_arguments(p) -> None:
     """``--sampler`` / ``--inference-steps`` (diffusion preset), shared with eval, bench and sweep-cot."""
-    p.add_argument("--sampler", choices=("ddpm", "ddim"),
-                   help="diffusion preset: reverse-chain sampler (default ddpm)")
-    p.add_argument("--inference-steps", type=int,
-                   help="diffusion preset: denoising steps per policy call (default 10; 100 = full DDPM)")
+    add_config_arguments(p, DiffusionConfig, only=("sampler", "inference_steps"))
 
 
 def apply_sampler_arguments(policy, args):
@@ -112,24 +110,23 @@ def config_from_args(args: argparse.Namespace):
     """The TrainConfig of parsed ``sril train`` arguments (on --resume: the run's, updated by the given flags)."""
     from pathlib import Path
 
-    from sril_trl.cli.common import image_size_arg
     from sril_trl.modules import load_checkpoint
+    from sril_trl.modules.config import preset_settings
     from sril_trl.train import TrainConfig
 
-    if isinstance(getattr(args, "image_size", None), list):
-        try:
-            args.image_size = list(image_size_arg(args.image_size))
-        except argparse.ArgumentTypeError as err:
-            raise UserError(str(err)) from None
+    settings = policy_arguments(args)
     base = {}
     if args.resume and (Path(args.out) / CHECKPOINT_NAME).exists():
         base = dict(load_checkpoint(f"{args.out}/{CHECKPOINT_NAME}").get("train_config", {}))
         base = {k: v for k, v in base.items() if k in TrainConfig.__dataclass_fields__}
         if isinstance(base.get("data"), str) and base["data"].startswith("<in-memory"):
             base.pop("data")
+        # a stored policy dict: settings of another preset (older versions took them) are dropped
+        base["policy"] = preset_settings(base.get("preset", "sril"), base.get("policy", {}))
     given = {k: getattr(args, k) for k in _TRAIN_ARGS if getattr(args, k, None) is not None}
+    given.update({k: v for k, v in settings.items() if k in _TRAIN_POLICY_FIELDS})
     policy = dict(base.get("policy", {}))
-    policy.update({v: getattr(args, k) for k, v in _POLICY_ARGS.items() if getattr(args, k, None) is not None})
+    policy.update({k: v for k, v in settings.items() if k not in _TRAIN_POLICY_FIELDS})
     if getattr(args, "threads", None) is not None:  # the global --threads, when given explicitly
         given["threads"] = args.threads
     config = {**base, **given, "policy": policy, "resume": args.resume, "progress": not args.no_progress,

@@ -45,6 +45,7 @@ from sril_trl.evaluation.bench_checkpoints import (
 from sril_trl.evaluation.report import bench_plot, bench_table, num
 from sril_trl.evaluation.rows import ACCELERATED, ROW_NAMES, ROWS, row_key, row_name  # noqa: F401
 from sril_trl.evaluation.store import run_summary  # noqa: F401
+from sril_trl.modules.config import PolicyConfig, config_class, field_default, preset_settings
 
 __all__ = ["ROWS", "ROW_NAMES", "ACCELERATED", "BenchConfig", "run_bench", "write_reports", "markdown_table"]
 
@@ -54,14 +55,25 @@ logger = logging.getLogger(__name__)
 markdown_table = bench_table
 
 
+#: the BenchConfig fields that are policy settings (their defaults are PolicyConfig's)
+POLICY_FIELDS = ("obs", "chunk_size", "d_model", "cameras", "image_size")
+
+
 @dataclass
 class BenchConfig:
-    """What ``sril bench`` runs (every field has a flag)."""
+    """What ``sril bench`` runs (every field has a flag).
+
+    ``policy``: the policy settings every preset shares beyond ``obs``, ``chunk_size``, ``d_model``,
+    ``cameras`` and ``image_size`` (``make_policy`` kwargs; a preset's own, e.g. ``kl_weight``, go to that
+    preset only), or a :class:`~sril_trl.modules.config.PolicyConfig` holding them all: it then sets those five
+    fields and becomes the dict of its settings that differ from PolicyConfig's defaults (what ``summary.json``
+    records). :meth:`policy_config` is one preset's checked config.
+    """
 
     name: str = "bench"
     tasks: Sequence[str] = ("transfer_cube",)
     variants: Sequence[str] = ("act_chunk", "act_te", "sril_no_sil", "sril")
-    obs: str = "state"
+    obs: str = field_default(PolicyConfig, "obs")
     train_seeds: Sequence[int] = (0,)
     demos: int = 50
     demo_seed: int = 0
@@ -72,9 +84,9 @@ class BenchConfig:
     steps: int = 2000
     batch_size: int = 8
     lr: float = 1e-4
-    chunk_size: int = 100
-    d_model: int = 256
-    policy: dict = field(default_factory=dict)
+    chunk_size: int = field_default(PolicyConfig, "chunk_size")
+    d_model: int = field_default(PolicyConfig, "d_model")
+    policy: dict | PolicyConfig = field(default_factory=dict)
     #: TrainConfig overrides for the diffusion checkpoint, e.g. {"steps": 18000, "batch_size": 32,
     #: "policy": {"dec_layers": 4}} ("policy" is merged into ``policy``)
     diffusion: dict = field(default_factory=dict)
@@ -98,8 +110,27 @@ class BenchConfig:
     workers: int = 1
     #: checkpoints trained side by side, each in its own process (1: one after the other)
     train_jobs: int = 1
-    cameras: Sequence[str] = ("top",)
-    image_size: Sequence[int] = (120, 160)
+    cameras: Sequence[str] = field_default(PolicyConfig, "cameras")
+    image_size: Sequence[int] = field_default(PolicyConfig, "image_size")
+
+    def __post_init__(self) -> None:
+        if isinstance(self.policy, PolicyConfig):  # the typed form: written as the dict form
+            shared = self.policy
+            for name in POLICY_FIELDS:
+                setattr(self, name, getattr(shared, name))
+            defaults = PolicyConfig()
+            self.policy = {k: list(v) if isinstance(v, tuple) else v for k, v in shared.settings().items()
+                           if k not in POLICY_FIELDS and v != getattr(defaults, k)}
+
+    def policy_config(self, preset: str) -> PolicyConfig:
+        """The checked config of ``preset``'s checkpoints: the shared settings (``diffusion``: with
+        :attr:`diffusion`'s overrides), less the other presets' settings."""
+        overrides = dict(self.diffusion) if preset == "diffusion" else {}
+        settings = {"obs": self.obs, "chunk_size": overrides.get("chunk_size", self.chunk_size),
+                    "d_model": overrides.get("d_model", self.d_model), **self.policy, **overrides.get("policy", {})}
+        if self.obs == "pixels":
+            settings.update(cameras=tuple(self.cameras), image_size=tuple(self.image_size))
+        return config_class(preset).build(preset_settings(preset, settings), caller="make_policy()")
 
     @property
     def out(self) -> Path:
@@ -219,7 +250,6 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
     """Fail before anything runs on a config that cannot work; returns the parsed servo settings (all
     rows', SRIL rows')."""
     from sril_trl.data.accelerate import make_accelerator
-    from sril_trl.modules.policy import make_policy
 
     unknown = set(cfg.variants) - set(ROWS)
     if unknown:
@@ -240,8 +270,8 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
     if "entropy" in cfg.downsample and "act" not in {ROWS[v][0] for v in cfg.variants}:
         raise ValueError("the entropy acceleration's proxy is the bench's ACT checkpoint: include an ACT row")
     try:  # a typo in --policy fails here, not after the demos are recorded
-        for preset in dict.fromkeys(["sril"] + [ROWS[v][0] for v in cfg.variants if ROWS[v][0] != "diffusion"]):
-            make_policy(preset, obs=cfg.obs, chunk_size=cfg.chunk_size, d_model=cfg.d_model, **cfg.policy)
+        for preset in dict.fromkeys(["sril"] + [ROWS[v][0] for v in cfg.variants]):
+            cfg.policy_config(preset)
     except TypeError as err:
         raise ValueError(f"BenchConfig.policy: {err}") from None
     return gains, sril_gains

@@ -63,13 +63,15 @@ def _done(run: Path) -> bool:
 def train_checkpoint(cfg, job: CheckpointJob, progress: bool = True) -> Path:
     """Train ``job`` with the bench's settings (``cfg.diffusion`` overrides them for the diffusion preset)
     unless it is done; returns its run folder."""
+    from sril_trl.modules.config import preset_settings
     from sril_trl.train import TrainConfig, train
 
     run = checkpoint_dir(cfg, job)
     if not _done(run):
         overrides = dict(cfg.diffusion) if job.preset == "diffusion" else {}
         pixels = {"cameras": list(cfg.cameras), "image_size": list(cfg.image_size)} if cfg.obs == "pixels" else {}
-        policy = {**cfg.policy, **overrides.pop("policy", {}), **pixels}
+        # the bench's shared settings, less the other presets' (e.g. ACT's kl_weight for a sril checkpoint)
+        policy = preset_settings(job.preset, {**cfg.policy, **overrides.pop("policy", {}), **pixels})
         settings = dict(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, chunk_size=cfg.chunk_size,
                         d_model=cfg.d_model)
         train(TrainConfig(

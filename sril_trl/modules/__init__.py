@@ -14,6 +14,15 @@ from sril_trl.modules.checkpoint import (
     policy_checkpoint,
     save_checkpoint,
 )
+from sril_trl.modules.config import (
+    POLICY_CONFIGS,
+    ACTConfig,
+    DiffusionConfig,
+    PolicyConfig,
+    SRILConfig,
+    policy_config,
+    register_policy_config,
+)
 from sril_trl.modules.diffusion import DiffusionPolicy, MaskedDiffusionLoss, NoiseScheduler
 from sril_trl.modules.loss import TOTAL_LOSS_KEYS, MaskedACTLoss, make_loss, total_loss
 from sril_trl.modules.normalization import STD_FLOOR, compute_stats, identity_stats
@@ -27,6 +36,13 @@ from sril_trl.modules.policy import (
 )
 
 __all__ = [
+    "PolicyConfig",
+    "SRILConfig",
+    "ACTConfig",
+    "DiffusionConfig",
+    "POLICY_CONFIGS",
+    "policy_config",
+    "register_policy_config",
     "ChunkPolicy",
     "ChunkTransformer",
     "FrozenBatchNorm2d",

@@ -1,6 +1,7 @@
 """Policy checkpoints: atomic save, and ``load_policy(RUN or file)`` -> a ready ChunkPolicy in eval mode.
 
-A checkpoint is a ``torch.save``'d dict: ``format``, ``config`` (``make_policy`` kwargs),
+A checkpoint is a ``torch.save``'d dict: ``format``, ``config`` (``make_policy`` kwargs,
+:meth:`~sril_trl.modules.config.PolicyConfig.checkpoint_dict`),
 ``state_dict``, ``stats`` (nested dict of tensors), ``task``, ``preset``, ``obs`` (``obs``,
 ``cameras``, ``image_size``), plus what training adds (``step``, ``optimizer``, ``rng``,
 ``train_config``, ``data_dir``). A run directory holds ``checkpoint.pt`` (latest) and ``best.pt``
@@ -41,6 +42,9 @@ import torch
 from tensordict import TensorDict
 
 from sril_trl.errors import DataIntegrityError
+from sril_trl.files.lock import pid_alive
+from sril_trl.files.writes import write_error
+from sril_trl.modules.config import PolicyConfig
 from sril_trl.modules.policy import ChunkPolicy, make_policy
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_NAME", "policy_checkpoint", "save_checkpoint",
@@ -101,8 +105,6 @@ class _RecordingWriter:
 
 def _remove_stale_temporaries(path: Path) -> None:
     """Temporary files ``.NAME.tmpPID`` of writers that are gone (killed while saving)."""
-    from sril_trl.data.lock import pid_alive
-
     pattern = re.compile(rf"^\.{re.escape(path.name)}\.tmp(\d+)$")
     for tmp in path.parent.glob(f".{path.name}.tmp*"):
         match = pattern.match(tmp.name)
@@ -113,8 +115,6 @@ def _remove_stale_temporaries(path: Path) -> None:
 
 
 def _write_atomic(path: Path, write) -> None:
-    from sril_trl.data.demos import write_error
-
     _remove_stale_temporaries(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     recorder = None
@@ -213,7 +213,8 @@ def load_policy(path: str | Path, *, task: str | None = None, map_location="cpu"
         )
     if task is not None and ckpt_task is None:
         logger.warning("checkpoint %s records no task; using it for task %r", path, task)
-    policy = make_policy(**checkpoint["config"], stats=TensorDict(checkpoint["stats"]))
+    # a stored config: settings of another preset (older checkpoints recorded whatever was passed) are dropped
+    policy = make_policy(PolicyConfig.from_dict(checkpoint["config"]), stats=TensorDict(checkpoint["stats"]))
     policy.load_state_dict(checkpoint["state_dict"])
     # the servos of its training data (see sril_trl.envs.control); None: stock (older checkpoints)
     policy.gains = checkpoint.get("gains")

@@ -57,7 +57,16 @@ from torch import nn
 from torchrl.objectives import DiffusionBCLoss
 
 from sril_trl import keys
-from sril_trl.modules.policy import ChunkPolicy, ChunkTransformer, _sinusoid_1d, register_preset
+from sril_trl.modules.config import (  # noqa: F401  (BETA_SCHEDULES, SAMPLERS, DEFAULT_INFERENCE_STEPS: re-exported)
+    BETA_SCHEDULES,
+    DEFAULT_INFERENCE_STEPS,
+    SAMPLERS,
+    DiffusionConfig,
+    check_diffusion_settings,
+    field_default,
+)
+from sril_trl.modules.network import ChunkTransformer, _sinusoid_1d
+from sril_trl.modules.policy import ChunkPolicy, register_preset
 
 __all__ = [
     "BETA_SCHEDULES",
@@ -69,40 +78,29 @@ __all__ = [
     "diffusion_config",
 ]
 
-BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
-SAMPLERS = ("ddim", "ddpm")
-#: inference steps when not given (either sampler): a chain of 10 steps T // 10 apart
-DEFAULT_INFERENCE_STEPS = 10
 
 
-def diffusion_config(
-    *,
-    d_model: int,
-    diffusion_steps: int = 100,
-    inference_steps: int | None = None,
-    sampler: str = "ddpm",
-    beta_schedule: str = "squaredcos_cap_v2",
-    clip_sample: float | None = 6.0,
-) -> dict:
+def diffusion_config(*, d_model: int, **settings) -> dict:
     """The checked, resolved settings of the ``diffusion`` preset (stored in the policy config).
 
-    Args:
-        d_model: the transformer width (must be even: sinusoidal timestep embedding).
-        diffusion_steps: training timesteps T of the DDPM forward process (Chi et al.: 100).
-        inference_steps: denoising steps S at inference, in ``[1, T]`` (default 10; ``T`` runs the
-            full DDPM chain); the timesteps are ``T // S`` apart, starting at 0 (diffusers'
-            "leading" spacing).
-        sampler: ``"ddpm"`` (ancestral: each step samples the DDPM posterior
-            ``q(x_t' | x_t, x0_pred)`` between the chain's timesteps, fixed-small variance; with
-            ``S < T`` this is DDIM with eta = 1) or ``"ddim"`` (deterministic, eta = 0).
-        beta_schedule: ``"squaredcos_cap_v2"`` (Nichol & Dhariwal's cosine, Chi et al.'s choice) or
-            ``"linear"`` (DDPM's 1e-4 .. 0.02).
-        clip_sample: at each step the predicted clean chunk is clipped to ``[-clip, clip]`` in
-            normalized (std) units -- Chi et al. clip to [-1, 1] of min/max-normalized actions; the
-            stats here are mean/std, and the recorded demos reach |z| = 5.0 (transfer_cube) and 4.6
-            (bimanual_insertion), hence 6. Needed with the cosine schedule: abar_99 = 2.4e-7, so an
-            unclipped DDPM step at t = 99 multiplies the noise-prediction error by 2000 in x0. ``None``
-            disables it.
+    ``settings``: ``diffusion_steps``, ``inference_steps``, ``sampler``, ``beta_schedule``, ``clip_sample``,
+    each defaulting to :class:`~sril_trl.modules.config.DiffusionConfig`'s (where they are documented):
+
+    * ``diffusion_steps``: training timesteps T of the DDPM forward process (Chi et al.: 100).
+    * ``inference_steps``: denoising steps S at inference, in ``[1, T]`` (default 10; ``T`` runs the
+      full DDPM chain); the timesteps are ``T // S`` apart, starting at 0 (diffusers' "leading" spacing).
+    * ``sampler``: ``"ddpm"`` (ancestral: each step samples the DDPM posterior ``q(x_t' | x_t, x0_pred)``
+      between the chain's timesteps, fixed-small variance; with ``S < T`` this is DDIM with eta = 1) or
+      ``"ddim"`` (deterministic, eta = 0).
+    * ``beta_schedule``: ``"squaredcos_cap_v2"`` (Nichol & Dhariwal's cosine, Chi et al.'s choice) or
+      ``"linear"`` (DDPM's 1e-4 .. 0.02).
+    * ``clip_sample``: at each step the predicted clean chunk is clipped to ``[-clip, clip]`` in
+      normalized (std) units -- Chi et al. clip to [-1, 1] of min/max-normalized actions; the stats here
+      are mean/std, and the recorded demos reach |z| = 5.0 (transfer_cube) and 4.6 (bimanual_insertion),
+      hence 6. Needed with the cosine schedule: abar_99 = 2.4e-7, so an unclipped DDPM step at t = 99
+      multiplies the noise-prediction error by 2000 in x0. ``None`` disables it.
+
+    ``d_model`` (the transformer width) must be even: sinusoidal timestep embedding.
 
     Examples:
         >>> diffusion_config(d_model=32)["sampler"], diffusion_config(d_model=32, sampler="ddim")["inference_steps"]
@@ -112,27 +110,12 @@ def diffusion_config(
         ...
         ValueError: inference_steps must be an int in [1, diffusion_steps=100], got 0
     """
-    if sampler not in SAMPLERS:
-        raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
-    if beta_schedule not in BETA_SCHEDULES:
-        raise ValueError(f"beta_schedule must be one of {BETA_SCHEDULES}, got {beta_schedule!r}")
-    if isinstance(diffusion_steps, bool) or not isinstance(diffusion_steps, int) or diffusion_steps < 2:
-        raise ValueError(f"diffusion_steps must be an int >= 2, got {diffusion_steps!r}")
-    if inference_steps is None:
-        inference_steps = min(DEFAULT_INFERENCE_STEPS, diffusion_steps)
-    if (isinstance(inference_steps, bool) or not isinstance(inference_steps, int)
-            or not 1 <= inference_steps <= diffusion_steps):
-        raise ValueError(
-            f"inference_steps must be an int in [1, diffusion_steps={diffusion_steps}], got {inference_steps!r}"
-        )
-    if clip_sample is not None:
-        if isinstance(clip_sample, bool) or not isinstance(clip_sample, (int, float)) or not clip_sample > 0:
-            raise ValueError(f"clip_sample must be a float > 0 or None, got {clip_sample!r}")
-        clip_sample = float(clip_sample)
-    if d_model % 2:
-        raise ValueError(f"d_model must be even for preset='diffusion' (sinusoidal timestep embedding), got {d_model}")
-    return dict(diffusion_steps=diffusion_steps, inference_steps=inference_steps, sampler=sampler,
-                beta_schedule=beta_schedule, clip_sample=clip_sample)
+    names = ("diffusion_steps", "inference_steps", "sampler", "beta_schedule", "clip_sample")
+    unknown = set(settings) - set(names)
+    if unknown:
+        raise TypeError(f"diffusion_config() got an unexpected keyword argument {sorted(unknown)[0]!r}")
+    return check_diffusion_settings(d_model=d_model, **{n: settings.get(n, field_default(DiffusionConfig, n))
+                                                        for n in names})
 
 
 def _betas(schedule: str, steps: int) -> torch.Tensor:
@@ -395,4 +378,4 @@ class MaskedDiffusionLoss(DiffusionBCLoss):
         return TensorDict({"loss_diffusion_bc": self._reduce_loss(error, mask=mask)}, batch_size=[])
 
 
-register_preset("diffusion", diffusion_config, DiffusionChunkNet, DiffusionPolicy)
+register_preset("diffusion", DiffusionChunkNet, DiffusionPolicy)

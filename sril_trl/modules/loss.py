@@ -34,6 +34,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import ACTLoss, BCLoss, LossModule
 
 from sril_trl import keys
+from sril_trl.modules.config import ACTConfig, field_default
 
 __all__ = ["MaskedACTLoss", "make_loss", "total_loss", "TOTAL_LOSS_KEYS"]
 
@@ -65,7 +66,7 @@ class MaskedACTLoss(ACTLoss):
 
     default_keys = _AcceptedKeys()
 
-    def __init__(self, actor_network, *, kl_weight: float = 10.0) -> None:
+    def __init__(self, actor_network, *, kl_weight: float = field_default(ACTConfig, "kl_weight")) -> None:
         super().__init__(actor_network, kl_weight=kl_weight, reduction="mean")
         self._error = _ScaledError(actor_network, p=1)
 

@@ -32,257 +32,23 @@ Examples:
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
-import math
-from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from torch import nn
 
 from sril_trl import keys
-from sril_trl.modules.backbone import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    RESNET_LAYERS,
-    ResNetBackbone,
-    sine_position_embedding_2d,
-)
+from sril_trl.modules.config import OBS_MODES, PAPER_CONFIG, PRESETS, PolicyConfig, config_class
+from sril_trl.modules.network import _DIMS, _KEY_OF, ChunkTransformer, _input_names
 from sril_trl.modules.normalization import identity_stats
 
 __all__ = ["ChunkTransformer", "ChunkPolicy", "MissingKeyError", "make_policy", "PAPER_CONFIG", "PRESETS", "OBS_MODES"]
 
 logger = logging.getLogger(__name__)
-
-PRESETS = ("sril", "act", "diffusion")
-OBS_MODES = ("state", "pixels")
-
-#: the paper's sizes (ResNet34, d_model 512, 480x640 images, K = 100; ACT's feed-forward 3200).
-#: ACT ran 7 decoder layers but used only the first one's output, so 1 is the same function.
-PAPER_CONFIG = dict(
-    obs="pixels",
-    chunk_size=100,
-    d_model=512,
-    nheads=8,
-    enc_layers=4,
-    dec_layers=1,
-    ff_dim=3200,
-    backbone="resnet34",
-    image_size=(480, 640),
-)
-
-#: observation dims of the fixed-size inputs (env_state is task dependent)
-_DIMS = {"qpos": keys.ACTION_DIM, "qvel": keys.ACTION_DIM, "eeft": 2, "last_action": keys.ACTION_DIM}
-_KEY_OF = {"qpos": keys.QPOS, "qvel": keys.QVEL, "eeft": keys.EEFT, "env_state": keys.ENV_STATE,
-           "last_action": keys.LAST_ACTION}
-
-
-def _input_names(preset: str, obs: str) -> list[str]:
-    # sril and diffusion read the full state; ACT reads qpos only
-    names = ["qpos"] if preset == "act" else ["qpos", "qvel", "eeft", "last_action"]
-    return names + (["env_state"] if obs == "state" else [])
-
-
-class _Standardize(nn.Module):
-    """(x - mean) / std with the stats as buffers (saved in the state dict)."""
-
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        super().__init__()
-        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32).clone())
-        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32).clone())
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.mean) / self.std
-
-    def inverse(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.std + self.mean
-
-
-def _sinusoid_1d(length: int, dim: int) -> torch.Tensor:
-    pos = torch.arange(length, dtype=torch.float32)[:, None]
-    div = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
-    enc = torch.zeros(length, dim)
-    enc[:, 0::2] = torch.sin(pos * div)
-    enc[:, 1::2] = torch.cos(pos * div)
-    return enc
-
-
-def _encoder(d_model, nheads, ff_dim, dropout, layers) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(d_model, nheads, ff_dim, dropout, batch_first=True)
-    return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-
-
-class ChunkTransformer(nn.Module):
-    """The network of a :class:`ChunkPolicy`: raw observation tensors in, physical chunk out.
-
-    ``forward(*inputs, target=None, is_pad=None)`` takes the inputs in :attr:`input_names` order
-    (then one uint8 image per camera in pixel mode), each with the same leading batch dims, and
-    returns ``(chunk [*B, K, C], mu, log_var)``; mu/log_var are ``None`` unless the ``act`` preset
-    is in training mode with a ``target`` chunk (physical units, for its CVAE encoder).
-    """
-
-    #: extra ``nn.TransformerDecoderLayer`` arguments (ACT's post-norm ReLU layer here; subclasses may differ)
-    decoder_layer_kwargs: dict = {}
-
-    def __init__(
-        self,
-        preset: str,
-        obs: str,
-        *,
-        chunk_size: int,
-        d_model: int,
-        nheads: int,
-        enc_layers: int,
-        dec_layers: int,
-        ff_dim: int,
-        dropout: float,
-        backbone: str,
-        backbone_norm: str,
-        cameras: Sequence[str],
-        image_size: tuple[int, int],
-        latent_dim: int,
-        env_state_dim: int,
-        stats: TensorDictBase,
-        pretrained_backbone: str | Path | None = None,
-    ) -> None:
-        super().__init__()
-        self.preset, self.obs = preset, obs
-        self.chunk_size, self.d_model = chunk_size, d_model
-        self.cameras, self.image_size = tuple(cameras), tuple(image_size)
-        self.latent_dim = latent_dim
-        self.input_names = _input_names(preset, obs)
-        self.dims = dict(_DIMS, env_state=env_state_dim)
-        self.chunk_dim = 2 * keys.ACTION_DIM if preset == "sril" else keys.ACTION_DIM
-        self.norm = nn.ModuleDict(
-            {n: _Standardize(stats[_KEY_OF[n]]["mean"], stats[_KEY_OF[n]]["std"]) for n in self.input_names}
-        )
-        targets = [keys.ACTION_KEY, keys.ACTION_QVEL] if preset == "sril" else [keys.ACTION_KEY]
-        self.norm["chunk"] = _Standardize(
-            torch.cat([stats[t]["mean"] for t in targets]), torch.cat([stats[t]["std"] for t in targets])
-        )
-
-        # one-token projections; their order is the token order
-        if preset != "act":
-            self.state_proj = nn.Sequential(nn.Linear(30, d_model), nn.ReLU(), nn.Linear(d_model, d_model))
-            self.last_action_proj = nn.Linear(keys.ACTION_DIM, d_model)
-            n_tokens = 2
-        else:
-            self.latent_out_proj = nn.Linear(latent_dim, d_model)
-            self.qpos_proj = nn.Linear(keys.ACTION_DIM, d_model)
-            n_tokens = 2
-            # CVAE encoder over [CLS, qpos, a_0 .. a_{K-1}] (training only)
-            self.cls_embed = nn.Embedding(1, d_model)
-            self.cvae_qpos_proj = nn.Linear(keys.ACTION_DIM, d_model)
-            self.cvae_action_proj = nn.Linear(keys.ACTION_DIM, d_model)
-            self.cvae_encoder = _encoder(d_model, nheads, ff_dim, dropout, enc_layers)
-            self.register_buffer("cvae_pos", _sinusoid_1d(chunk_size + 2, d_model), persistent=False)
-            self.latent_proj = nn.Linear(d_model, 2 * latent_dim)
-        if obs == "state":
-            self.env_state_proj = nn.Linear(env_state_dim, d_model)
-            n_tokens += 1
-        else:
-            self.backbone = ResNetBackbone(backbone, backbone_norm, pretrained_backbone)
-            self.input_proj = nn.Conv2d(ResNetBackbone.num_channels, d_model, 1)
-            self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN)[:, None, None], persistent=False)
-            self.register_buffer("image_std", torch.tensor(IMAGENET_STD)[:, None, None], persistent=False)
-        self.token_pos = nn.Embedding(n_tokens, d_model)
-        self.encoder = _encoder(d_model, nheads, ff_dim, dropout, enc_layers)
-        self.queries = nn.Embedding(chunk_size, d_model)
-        dec_layer = nn.TransformerDecoderLayer(d_model, nheads, ff_dim, dropout, batch_first=True,
-                                               **self.decoder_layer_kwargs)
-        self.decoder = nn.TransformerDecoder(dec_layer, dec_layers, norm=nn.LayerNorm(d_model))
-        self.head = nn.Linear(d_model, self.chunk_dim)
-
-    @property
-    def chunk_std(self) -> torch.Tensor:
-        """Training-set std of the C chunk dims (the loss scale)."""
-        return self.norm["chunk"].std
-
-    def _check(self, name: str, x: torch.Tensor, batch: torch.Size) -> None:
-        if x.shape[:-1] != batch or x.shape[-1] != self.dims[name]:
-            raise ValueError(
-                f"{_KEY_OF[name]} must be float [*B, {self.dims[name]}] with *B = {tuple(batch)}, "
-                f"got shape {tuple(x.shape)}"
-            )
-
-    def _image_tokens(self, images: Sequence[torch.Tensor], n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        feats = []
-        for cam, img in zip(self.cameras, images):
-            if img.ndim < 3 or img.shape[-3] != 3:
-                raise ValueError(f"{keys.image_key(cam)} must be [*B, 3, H, W], got {tuple(img.shape)}")
-            x = img.reshape(n, *img.shape[-3:])
-            x = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-            if tuple(x.shape[-2:]) != self.image_size:
-                # per-channel affine normalization commutes with interpolation: resize first (cheaper)
-                x = F.interpolate(x, size=self.image_size, mode="bilinear", align_corners=False, antialias=True)
-            x = (x - self.image_mean) / self.image_std
-            feats.append(self.input_proj(self.backbone(x)))
-        feat = torch.cat(feats, -1)  # cameras side by side, as ACT does
-        pos = sine_position_embedding_2d(feat.shape[-2], feat.shape[-1], self.d_model, device=feat.device)
-        return feat.flatten(2).transpose(1, 2), pos.flatten(1).T
-
-    def _cvae(self, qpos_n, target, is_pad, n):
-        """ACT's CVAE posterior q(z | qpos, chunk): (z, mu, log_var)."""
-        chunk_n = self.norm["chunk"](target.reshape(n, self.chunk_size, self.chunk_dim))
-        tokens = torch.cat(
-            [self.cls_embed.weight.expand(n, 1, -1), self.cvae_qpos_proj(qpos_n)[:, None],
-             self.cvae_action_proj(chunk_n)], 1
-        ) + self.cvae_pos
-        pad_mask = None
-        if is_pad is not None:
-            pad_mask = torch.cat([is_pad.new_zeros(n, 2), is_pad.reshape(n, self.chunk_size)], 1).bool()
-        cls_out = self.cvae_encoder(tokens, src_key_padding_mask=pad_mask)[:, 0]
-        mu, log_var = self.latent_proj(cls_out).chunk(2, -1)
-        z = mu + (0.5 * log_var).exp() * torch.randn_like(mu)
-        return z, mu, log_var
-
-    def encode(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
-               is_pad: torch.Tensor | None = None, latent: torch.Tensor | None = None):
-        """The encoder memory ``[N, S, d_model]`` of the inputs (N = the product of the batch dims) and
-        ACT's ``(mu, log_var)`` ``[N, latent_dim]`` (``None`` unless as described in :meth:`forward`).
-        ``latent`` ``[N, latent_dim]`` (``act``, not training): the CVAE latent z instead of 0."""
-        n_state = len(self.input_names)
-        batch = inputs[0].shape[:-1]
-        n = math.prod(batch)
-        x = {}
-        for name, value in zip(self.input_names, inputs[:n_state]):
-            self._check(name, value, batch)
-            x[name] = self.norm[name](value.reshape(n, -1).float())
-        mu = log_var = None
-        if self.preset != "act":
-            tokens = [self.state_proj(torch.cat([x["qpos"], x["qvel"], x["eeft"]], -1)),
-                      self.last_action_proj(x["last_action"])]
-        else:
-            if self.training and target is not None:
-                z, mu, log_var = self._cvae(x["qpos"], target, is_pad, n)
-            elif latent is not None:
-                z = latent.reshape(n, self.latent_dim).to(x["qpos"])
-            else:
-                z = x["qpos"].new_zeros(n, self.latent_dim)
-            tokens = [self.latent_out_proj(z), self.qpos_proj(x["qpos"])]
-        if self.obs == "state":
-            tokens.append(self.env_state_proj(x["env_state"]))
-        src = torch.stack(tokens, 1) + self.token_pos.weight
-        if self.obs == "pixels":
-            img_tokens, img_pos = self._image_tokens(inputs[n_state:], n)
-            src = torch.cat([src, img_tokens + img_pos], 1)
-        return self.encoder(src), mu, log_var
-
-    def forward(self, *inputs: torch.Tensor, target: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None, latent: torch.Tensor | None = None):
-        batch = inputs[0].shape[:-1]
-        memory, mu, log_var = self.encode(*inputs, target=target, is_pad=is_pad, latent=latent)
-        n = memory.shape[0]
-        out = self.decoder(self.queries.weight.expand(n, -1, -1), memory)
-        chunk = self.norm["chunk"].inverse(self.head(out)).reshape(*batch, self.chunk_size, self.chunk_dim)
-        if mu is not None:
-            mu, log_var = mu.reshape(*batch, -1), log_var.reshape(*batch, -1)
-        return chunk, mu, log_var
-
 
 class MissingKeyError(KeyError):
     """A KeyError whose message prints as written (KeyError quotes its message)."""
@@ -296,8 +62,9 @@ class ChunkPolicy(TensorDictModule):
 
     Attributes: ``chunk_size`` (K), ``action_dim`` (14 executed position dims), ``chunk_dim``
     (28 for ``sril``, 14 for ``act``), ``action_std`` ([14] training-set std of the position
-    actions), ``task``, ``preset``, ``obs``, ``config`` (``make_policy(**config, stats=...)``
-    rebuilds it) and ``stats``.
+    actions), ``task``, ``preset``, ``obs``, ``config`` (the checkpoint's dict:
+    ``make_policy(**config, stats=...)`` rebuilds it), ``policy_config`` (the same as a typed
+    :class:`~sril_trl.modules.config.PolicyConfig`) and ``stats``.
 
     The ``act`` preset, in training mode, also reads the target chunk at ``("vla_action", "chunk")``
     and the ``"action_is_pad"`` mask (for its CVAE encoder) and writes ``"mu"`` and ``"log_var"``;
@@ -314,6 +81,11 @@ class ChunkPolicy(TensorDictModule):
         self.chunk_size, self.chunk_dim, self.action_dim = net.chunk_size, net.chunk_dim, keys.ACTION_DIM
         self.config = dict(config)
         self.stats = stats
+
+    @property
+    def policy_config(self) -> PolicyConfig:
+        """:attr:`config` as the preset's typed config (resolved: every derived setting explicit)."""
+        return PolicyConfig.from_dict(self.config)
 
     @property
     def action_std(self) -> torch.Tensor:
@@ -385,10 +157,9 @@ class ChunkPolicy(TensorDictModule):
 
 
 class PresetEntry(NamedTuple):
-    """A policy preset built by another module: ``config(**preset kwargs)`` -> the extra config entries
-    (also passed to ``net_cls``), the network and the policy classes."""
+    """A policy preset built by another module: its network and policy classes (the network also takes the
+    preset config's own settings, :meth:`~sril_trl.modules.config.PolicyConfig.checkpoint_dict`)."""
 
-    config: Callable[..., dict]
     net_cls: type
     policy_cls: type
 
@@ -398,95 +169,29 @@ class PresetEntry(NamedTuple):
 PRESET_REGISTRY: dict[str, PresetEntry] = {}
 
 
-def register_preset(name: str, config: Callable[..., dict], net_cls: type, policy_cls: type) -> None:
-    """Make ``make_policy(name, ...)`` build ``policy_cls(net_cls(...))`` with ``config``'s extra settings."""
+def register_preset(name: str, net_cls: type, policy_cls: type) -> None:
+    """Make ``make_policy(name, ...)`` build ``policy_cls(net_cls(...))`` (its settings: the config class
+    registered for ``name``, :func:`~sril_trl.modules.config.register_policy_config`)."""
     if name not in PRESETS:
         raise ValueError(f"preset {name!r} is not one of {PRESETS}")
-    PRESET_REGISTRY[name] = PresetEntry(config, net_cls, policy_cls)
+    PRESET_REGISTRY[name] = PresetEntry(net_cls, policy_cls)
 
 
-def _check_choice(name, value, choices):
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+def _as_config(preset: str | PolicyConfig, settings: dict) -> PolicyConfig:
+    """The checked config of ``make_policy``'s arguments (``settings`` override a given config's)."""
+    if isinstance(preset, PolicyConfig):
+        if type(preset) is PolicyConfig:
+            raise ValueError("make_policy needs a preset's config (SRILConfig, ACTConfig, DiffusionConfig), "
+                             "not the PolicyConfig base")
+        return type(preset).build({**preset.settings(), **settings}, caller="make_policy()") if settings else preset
+    return config_class(preset).build(settings, caller="make_policy()")
 
 
-def make_policy(
-    preset: str = "sril",
-    *,
-    obs: str = "state",
-    chunk_size: int = 100,
-    d_model: int = 256,
-    nheads: int = 8,
-    enc_layers: int = 4,
-    dec_layers: int | None = None,
-    ff_dim: int | None = None,
-    dropout: float = 0.1,
-    backbone: str = "resnet18",
-    backbone_norm: str = "auto",
-    cameras: Sequence[str] = ("top",),
-    image_size: Sequence[int] = (120, 160),
-    latent_dim: int = 32,
-    kl_weight: float = 10.0,
-    stats: TensorDictBase | dict | None = None,
-    env_state_dim: int | None = None,
-    pretrained_backbone: str | Path | None = None,
-    task: str | None = None,
-    diffusion_steps: int = 100,
-    inference_steps: int | None = None,
-    sampler: str = "ddpm",
-    beta_schedule: str = "squaredcos_cap_v2",
-    clip_sample: float | None = 6.0,
-) -> ChunkPolicy:
-    """Build a :class:`ChunkPolicy` (``make_policy(preset, **PAPER_CONFIG)`` gives the paper's sizes).
-
-    Args:
-        preset: ``"sril"`` (28-dim chunks: positions + velocities, MSE), ``"act"`` (14-dim, CVAE) or
-            ``"diffusion"`` (14-dim, Diffusion Policy: :class:`~sril_trl.modules.diffusion.DiffusionPolicy`).
-        obs: ``"state"`` (qpos/qvel/eeft/env_state, no images) or ``"pixels"`` (images from ``cameras``).
-        chunk_size: K, actions per chunk.
-        d_model, nheads, enc_layers, dec_layers, ff_dim (default 4 * d_model), dropout: transformer sizes
-            (``dec_layers`` default: 1, or 4 denoiser layers for ``diffusion``).
-        backbone: ``"resnet18"`` or ``"resnet34"`` (pixel mode).
-        backbone_norm: ``"frozen"`` (FrozenBatchNorm), ``"batch"`` (BatchNorm2d), or ``"auto"``:
-            frozen when ``pretrained_backbone`` is given, batch otherwise (training from scratch).
-        image_size: (H, W) the backbone sees; images of another size are resized (bilinear, antialiased).
-        latent_dim, kl_weight: ACT's CVAE latent size and KL weight (``act`` preset).
-        stats: normalization stats from :func:`~sril_trl.modules.compute_stats` (default: none, i.e.
-            mean 0 / std 1 -- fine for tests, not for training).
-        env_state_dim: size of ``("observation", "env_state")`` (state mode); default: from ``stats``,
-            else 7 (one free-joint object).
-        pretrained_backbone: path of a local torchvision ResNet state dict (never downloaded).
-        task: the task the policy is trained for (checked by ``load_policy(..., task=...)``).
-        diffusion_steps, inference_steps, sampler, beta_schedule, clip_sample: the ``diffusion``
-            preset's noise schedule and sampler, see :func:`~sril_trl.modules.diffusion.diffusion_config`.
-    """
-    _check_choice("preset", preset, PRESETS)
-    _check_choice("obs", obs, OBS_MODES)
-    _check_choice("backbone", backbone, tuple(RESNET_LAYERS))
-    _check_choice("backbone_norm", backbone_norm, ("auto", "frozen", "batch"))
-    if dec_layers is None:
-        dec_layers = 4 if preset == "diffusion" else 1
-    for name, value in dict(chunk_size=chunk_size, d_model=d_model, nheads=nheads, enc_layers=enc_layers,
-                            dec_layers=dec_layers, latent_dim=latent_dim).items():
-        if not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-    if d_model % nheads:
-        raise ValueError(f"d_model ({d_model}) must be divisible by nheads ({nheads})")
-    if obs == "pixels" and d_model % 4:
-        raise ValueError(f"d_model must be divisible by 4 in pixel mode (2D sine embedding), got {d_model}")
-    if not 0.0 <= dropout < 1.0:
-        raise ValueError(f"dropout must be in [0, 1), got {dropout}")
-    if kl_weight < 0:
-        raise ValueError(f"kl_weight must be >= 0, got {kl_weight}")
-    image_size = tuple(int(s) for s in image_size)
-    if len(image_size) != 2 or min(image_size) < 16:
-        raise ValueError(f"image_size must be (H, W) with H, W >= 16, got {image_size}")
-    cameras = tuple(cameras)
-    if obs == "pixels" and not cameras:
-        raise ValueError("cameras must name at least one camera when obs='pixels'")
-    if backbone_norm == "auto":
-        backbone_norm = "frozen" if pretrained_backbone is not None else "batch"
-
+def _checked_stats(cfg: PolicyConfig, stats: TensorDictBase | dict | None) -> tuple[PolicyConfig, TensorDictBase]:
+    """``cfg`` with its ``env_state_dim`` (from ``stats``, else the config's, else 7) and the stats the
+    policy normalizes with (the entries its preset and obs mode need, checked; identity when none)."""
+    preset, obs = cfg.preset, cfg.obs
+    env_state_dim = cfg.env_state_dim
     if stats is not None and not isinstance(stats, TensorDictBase):
         stats = TensorDict(stats)
     if stats is not None and stats.get(keys.ENV_STATE, None) is not None:
@@ -494,9 +199,9 @@ def make_policy(
         if env_state_dim is not None and env_state_dim != stats_dim:
             raise ValueError(f"env_state_dim={env_state_dim} but the stats have {stats_dim} env_state dims")
         env_state_dim = stats_dim
-    env_state_dim = 7 if env_state_dim is None else int(env_state_dim)
+    cfg = dataclasses.replace(cfg, env_state_dim=7 if env_state_dim is None else int(env_state_dim)).resolved()
     targets = [keys.ACTION_KEY, keys.ACTION_QVEL] if preset == "sril" else [keys.ACTION_KEY]
-    dims = {_KEY_OF[n]: dict(_DIMS, env_state=env_state_dim)[n] for n in _input_names(preset, obs)}
+    dims = {_KEY_OF[n]: dict(_DIMS, env_state=cfg.env_state_dim)[n] for n in _input_names(preset, obs)}
     dims.update({t: keys.ACTION_DIM for t in targets})
     if stats is None:
         logger.debug("make_policy: no stats given, inputs and outputs are not normalized")
@@ -506,27 +211,51 @@ def make_policy(
             raise KeyError(f"stats have no entry for {key!r} (needed by preset={preset!r}, obs={obs!r})")
         if stats.get((*((key,) if isinstance(key, str) else key), "mean")).shape != (dim,):
             raise ValueError(f"stats[{key!r}] must have {dim} dims")
-    stats = stats.select(*dims.keys()).clone()
+    return cfg, stats.select(*dims.keys()).clone()
 
-    config = dict(preset=preset, obs=obs, chunk_size=chunk_size, d_model=d_model, nheads=nheads,
-                  enc_layers=enc_layers, dec_layers=dec_layers, ff_dim=ff_dim or 4 * d_model,
-                  dropout=dropout, backbone=backbone, backbone_norm=backbone_norm, cameras=list(cameras),
-                  image_size=list(image_size), latent_dim=latent_dim, kl_weight=kl_weight,
-                  env_state_dim=env_state_dim, task=task)
-    net_cls, policy_cls, extra = ChunkTransformer, ChunkPolicy, {}
+
+def make_policy(preset: str | PolicyConfig = "sril", *, stats: TensorDictBase | dict | None = None,
+                **settings) -> ChunkPolicy:
+    """Build a :class:`ChunkPolicy` (``make_policy(preset, **PAPER_CONFIG)`` gives the paper's sizes).
+
+    Args:
+        preset: ``"sril"`` (28-dim chunks: positions + velocities, MSE), ``"act"`` (14-dim, CVAE) or
+            ``"diffusion"`` (14-dim, Diffusion Policy: :class:`~sril_trl.modules.diffusion.DiffusionPolicy`),
+            or a preset's config (:class:`~sril_trl.modules.config.SRILConfig`, ``ACTConfig``,
+            ``DiffusionConfig``).
+        stats: normalization stats from :func:`~sril_trl.modules.compute_stats` (default: none, i.e.
+            mean 0 / std 1 -- fine for tests, not for training); they also give ``env_state_dim``.
+        settings: the preset config's fields (overriding a given config's), each documented with its default
+            in :mod:`sril_trl.modules.config`: ``obs``, ``chunk_size``, ``d_model``, ``nheads``, ``enc_layers``,
+            ``dec_layers``, ``ff_dim``, ``dropout``, ``backbone``, ``backbone_norm``, ``cameras``,
+            ``image_size``, ``env_state_dim``, ``pretrained_backbone``, ``task``; ``act``: ``latent_dim``,
+            ``kl_weight``; ``diffusion``: ``diffusion_steps``, ``inference_steps``, ``sampler``,
+            ``beta_schedule``, ``clip_sample``. Another preset's setting is a ``ValueError`` unless it has that
+            preset's default (``make_policy(**policy.config)`` rebuilds any policy).
+
+    The policy's ``config`` is the resolved config's
+    :meth:`~sril_trl.modules.config.PolicyConfig.checkpoint_dict`, ``policy_config`` the typed one.
+
+    Examples:
+        >>> from sril_trl.modules.config import ACTConfig
+        >>> policy = make_policy(ACTConfig(chunk_size=4, d_model=16, nheads=2, enc_layers=1), kl_weight=5.0)
+        >>> policy.config["kl_weight"], policy.policy_config.chunk_size, type(policy.policy_config).__name__
+        (5.0, 4, 'ACTConfig')
+        >>> make_policy("sril", d_model=16, nheads=2, kl_weight=5.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: kl_weight=5.0 is a setting of the 'act' preset; preset 'sril' has no such setting
+    """
+    cfg = _as_config(preset, settings)
+    preset = cfg.preset
     if preset not in ("sril", "act") and preset not in PRESET_REGISTRY:
         raise ValueError(f"preset {preset!r} is not registered (import sril_trl.modules to register it)")
+    cfg, stats = _checked_stats(cfg, stats)
+    config = cfg.checkpoint_dict()
+    net_cls, policy_cls = ChunkTransformer, ChunkPolicy
     if preset in PRESET_REGISTRY:  # presets defined in other modules (diffusion), registered on import
-        entry = PRESET_REGISTRY[preset]
-        extra = entry.config(
-            d_model=d_model, diffusion_steps=diffusion_steps, inference_steps=inference_steps,
-            sampler=sampler, beta_schedule=beta_schedule, clip_sample=clip_sample)
-        config.update(extra)
-        net_cls, policy_cls = entry.net_cls, entry.policy_cls
-    net = net_cls(
-        preset, obs, chunk_size=chunk_size, d_model=d_model, nheads=nheads, enc_layers=enc_layers,
-        dec_layers=dec_layers, ff_dim=config["ff_dim"], dropout=dropout, backbone=backbone,
-        backbone_norm=backbone_norm, cameras=cameras, image_size=image_size, latent_dim=latent_dim,
-        env_state_dim=env_state_dim, stats=stats, pretrained_backbone=pretrained_backbone, **extra,
-    )
-    return policy_cls(net, config=config, stats=stats, task=task)
+        net_cls, policy_cls = PRESET_REGISTRY[preset]
+    net_kwargs = {k: v for k, v in config.items() if k not in ("preset", "obs", "kl_weight", "task")}
+    net_kwargs.update(cameras=tuple(cfg.cameras), image_size=tuple(cfg.image_size))
+    net = net_cls(preset, cfg.obs, **net_kwargs, stats=stats, pretrained_backbone=cfg.pretrained_backbone)
+    return policy_cls(net, config=config, stats=stats, task=cfg.task)

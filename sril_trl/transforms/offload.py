@@ -42,6 +42,7 @@ Examples:
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from typing import NamedTuple, Sequence
 
@@ -55,7 +56,6 @@ from sril_trl.keys import (
     ACTION_CHUNK_KEY,
     ACTION_DIM,
     ACTION_KEY,
-    DT,
     LAST_ACTION,
     POLICY_TIME,
     RENDERED,
@@ -63,23 +63,19 @@ from sril_trl.keys import (
     STAGE,
     SUCCESS,
 )
-from sril_trl.transforms.checks import check_chunk, check_float, check_int
+from sril_trl.transforms.checks import check_chunk, check_int
 from sril_trl.transforms.diagnostics import DIAG_KEY, diagnostics_spec, episode_totals, write_diagnostics
 from sril_trl.transforms.ensemble import ChunkEnsemble
 from sril_trl.transforms.latency import (
     MEASURED,
     DelayedStep,
-    check_delay,
-    check_execution,
-    max_covering,
     measured_delay,
     plan_delayed_step,
 )
+from sril_trl.transforms.offload_config import OffloadConfig
 from sril_trl.transforms.substeps import flat, leaf, run_sub_steps, sub_step_fn
 
-__all__ = ["SRILOffload", "episode_totals", "DIAG_KEY"]
-
-_MODES = ("sril", "act_te", "act_chunk")
+__all__ = ["SRILOffload", "OffloadConfig", "episode_totals", "DIAG_KEY"]
 
 
 class _Plan(NamedTuple):
@@ -151,8 +147,10 @@ class SRILOffload(Transform):
         chunk_size (int): ``K``, the number of actions per chunk.
         action_dim (int): the executed (position) dims, the first ``action_dim`` of the chunk. Default 14.
 
-    Keyword Args:
-        mode (str): ``"sril"``, ``"act_te"`` or ``"act_chunk"``.
+    Keyword Args (the settings, checked by and defaulting to :class:`~sril_trl.transforms.offload_config.OffloadConfig`,
+    where ``None`` is its default; :meth:`from_config` builds the transform from one, ``offload_config`` is the
+    resolved one):
+        mode (str): ``"sril"`` (default), ``"act_te"`` or ``"act_chunk"``.
         m (float, optional): ensemble weight exponent, ``w_k = exp(-m k)``, ``k = 0`` newest.
         cot (float, optional): cognitive offloading threshold in ``(0, 1]`` (sril).
         mced (int, optional): minimum number of predictions covering ``T+1`` before offloading,
@@ -225,7 +223,7 @@ class SRILOffload(Transform):
         chunk_size: int,
         action_dim: int = ACTION_DIM,
         *,
-        mode: str = "sril",
+        mode: str | None = None,
         m: float | None = None,
         cot: float | None = None,
         mced: int | None = None,
@@ -239,48 +237,31 @@ class SRILOffload(Transform):
         rendered_key: NestedKey = RENDERED,
         max_keys: Sequence[NestedKey] = (STAGE,),
         any_keys: Sequence[NestedKey] = (SUCCESS,),
-        delay: int | str = 0,
-        execution: str = "sync",
-        dt: float = DT,
+        delay: int | str | None = None,
+        execution: str | None = None,
+        dt: float | None = None,
         timing_key: NestedKey = POLICY_TIME,
         hold_key: NestedKey = LAST_ACTION,
     ):
         super().__init__(in_keys_inv=[action_key], out_keys_inv=[chunk_key])
-        if mode not in _MODES:
-            raise ValueError(f"SRILOffload: unknown mode {mode!r}, expected one of {list(_MODES)}")
-        self.mode = mode
-        self.chunk_size = K = check_int("chunk_size", chunk_size, low=1)
-        self.action_dim = A = check_int("action_dim", action_dim, low=1)
-        self.chunk_dim = check_int("chunk_dim", A if chunk_dim is None else chunk_dim, low=A)
-        self.cor_dims = n_cor = check_int("cor_dims", A if cor_dims is None else cor_dims, low=1, high=A)
-        # ACT's weighting in both ensembling modes by default, so that sril differs from act_te by
-        # offloading alone (the paper gives no m)
-        self.m = check_float("m", -0.01 if m is None else m)
-        if -self.m * (K - 1) > 50:  # the online sums hold relative weights up to exp(-m (K-1))
-            raise ValueError(
-                f"SRILOffload: m={self.m} with chunk_size={K} gives the oldest prediction a relative "
-                f"weight exp({-self.m * (K - 1):.3g}); use m >= {-50 / (K - 1):.3g}"
-            )
-        cot = check_float("cot", 0.9 if cot is None else cot)
-        if not 0.0 < cot <= 1.0:
-            raise ValueError(f"SRILOffload: cot must be in (0, 1], got {cot!r}")
-        self.cot = cot
-        self.delay = check_delay(delay)
-        self.execution = check_execution(execution)
-        # with a fixed async delay fewer predictions can cover a step (the calls are further apart on the plan's
-        # clock): the default asks for as many as can, up to 5, so that a delayed sril can still offload
-        covering = K - 1 if self.delay == MEASURED else max_covering(K, self.delay, self.execution)
-        if mced is None:
-            mced = max(1, min(5, covering))
-        self.mced = check_int("mced", mced, low=1, high=K)
-        if self.mced > covering and mode == "sril":
+        # the settings, checked and resolved by their config (None: its default)
+        optional = dict(mode=mode, m=m, cot=cot, mced=mced, mcod=mcod, chunk_dim=chunk_dim, cor_dims=cor_dims,
+                        delay=delay, execution=execution, dt=dt)
+        cfg = OffloadConfig(chunk_size=check_int("chunk_size", chunk_size, low=1), action_dim=action_dim,
+                            **{k: v for k, v in optional.items() if v is not None}).resolved()
+        self.offload_config = cfg
+        self.mode, self.chunk_size, self.action_dim, self.chunk_dim = cfg.mode, cfg.chunk_size, cfg.action_dim, cfg.chunk_dim
+        K, A, n_cor = cfg.chunk_size, cfg.action_dim, cfg.cor_dims
+        self.cor_dims, self.m, self.cot, self.mced, self.mcod = n_cor, cfg.m, cfg.cot, cfg.mced, cfg.mcod
+        self.delay, self.execution = cfg.delay, cfg.execution
+        covering = cfg.covering()
+        if self.mced > covering and self.mode == "sril":
             late = "" if self.delay in (0, MEASURED) else f" with delay={self.delay} ({self.execution})"
             warnings.warn(
                 f"SRILOffload: mced={self.mced} never offloads{late}: at most {covering} "
                 f"{'prediction covers' if covering == 1 else 'predictions cover'} the step it decides for",
                 stacklevel=2,
             )
-        self.mcod = check_int("mcod", 10 if mcod is None else mcod, low=1)
         if action_std is None:
             sigma = torch.ones(n_cor, dtype=torch.float64)
         else:
@@ -304,9 +285,7 @@ class SRILOffload(Transform):
         self.max_keys = tuple(max_keys)
         self.any_keys = tuple(any_keys)
         self._offload_len = min(self.mcod, K - 1)
-        self.dt = check_float("dt", dt)
-        if self.dt <= 0:
-            raise ValueError(f"SRILOffload: dt must be > 0, got {dt!r}")
+        self.dt = cfg.dt
         self.timing_key = timing_key
         self.hold_key = hold_key
         # the online ensemble (sril_trl.transforms.ensemble): S | W | c | s1 | s2 per env and future step
@@ -315,7 +294,19 @@ class SRILOffload(Transform):
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_policy(cls, policy, mode: str = "sril", **overrides) -> SRILOffload:
+    def from_config(cls, config: OffloadConfig, **kwargs) -> SRILOffload:
+        """The transform of an :class:`~sril_trl.transforms.offload_config.OffloadConfig`; ``kwargs``: the other
+        arguments (``action_std``, the keys) and the sizes the config leaves unset (e.g. ``chunk_size``).
+
+        Examples:
+            >>> SRILOffload.from_config(OffloadConfig(mode="act_te", delay=2), chunk_size=10).config["delay"]
+            2
+        """
+        settings = {k: v for k, v in dataclasses.asdict(config).items() if v is not None}
+        return cls(**{**settings, **kwargs})
+
+    @classmethod
+    def from_policy(cls, policy, mode: str | None = None, **overrides) -> SRILOffload:
         """Build the transform from a trained chunk policy's attributes.
 
         Reads ``policy.chunk_size``, ``policy.action_dim``, ``policy.chunk_dim`` (if present) and
