@@ -41,8 +41,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import torch
-from tensordict import TensorDict
 
 from sril_trl import keys
 from sril_trl.transforms.idle import GRIPPER_DIMS
@@ -205,7 +203,8 @@ def record_human_style_demos(
 def _record(task: str, episodes: int, out: Path, config: dict, max_attempts: int, progress: bool) -> dict:
     from tqdm.auto import tqdm
 
-    from sril_trl.data.demos import atomic_write_json, save_demos, write_memmap
+    from sril_trl.data.demos import atomic_write_json, save_demos
+    from sril_trl.data.record import load_partial_episodes, write_partial_episode
 
     partial = out.with_name(out.name + ".partial")
     progress_file = partial / "progress.json"
@@ -229,11 +228,7 @@ def _record(task: str, episodes: int, out: Path, config: dict, max_attempts: int
                                      gains=config["gains"])
         state["attempts"] += 1
         if ok:
-            demo.pop(("next", "observation", "image"), None)
-            tmp, final = partial / f".ep_{index:05d}.tmp", partial / f"ep_{index:05d}"
-            shutil.rmtree(tmp, ignore_errors=True)
-            write_memmap(demo, tmp)
-            os.replace(tmp, final)
+            write_partial_episode(demo, partial, index)
             state["demos"].append(info)
             bar.update(1)
         else:
@@ -241,7 +236,7 @@ def _record(task: str, episodes: int, out: Path, config: dict, max_attempts: int
             logger.info("%s seed %d: the human-style replay failed, discarded", task, episode_seed)
         atomic_write_json(state, progress_file)
     bar.close()
-    data = torch.cat([TensorDict.load_memmap(partial / f"ep_{i:05d}").clone() for i in range(episodes)], 0)
+    data = load_partial_episodes(partial, episodes)
     demos = state["demos"][:episodes]
     meta = dict(config)
     meta["human_style"] = {**config["human_style"], "demos": demos,

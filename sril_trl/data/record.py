@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Sequence
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from sril_trl import keys
@@ -131,6 +131,31 @@ def _record(task, episodes, out: Path, *, obs, cameras, image_size, seed, max_st
                          "the same command to resume") from None
 
 
+def write_partial_episode(episode: TensorDictBase, partial: Path, index: int) -> Path:
+    """Write one finished episode of a resumable recording as ``partial/ep_<index>`` (its ``next`` images, the
+    root images of the step after, dropped): written beside, then renamed, so a killed writer leaves no
+    half-written episode; a full disk is one :class:`~sril_trl.errors.WriteError` line naming the file."""
+    episode.pop(("next", "observation", "image"), None)
+    final, tmp = partial / f"ep_{index:05d}", partial / f".ep_{index:05d}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(final, ignore_errors=True)
+    try:
+        write_memmap(episode, tmp)
+        os.replace(tmp, final)
+    except BaseException as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        failure = write_error(err, final, "the partial episode was removed", "episode")
+        if failure is not None:
+            raise failure from None
+        raise
+    return final
+
+
+def load_partial_episodes(partial: Path, episodes: int) -> TensorDict:
+    """The first ``episodes`` episodes of ``partial`` (:func:`write_partial_episode`), in memory, concatenated."""
+    return torch.cat([TensorDict.load_memmap(partial / f"ep_{i:05d}").clone() for i in range(episodes)], 0)
+
+
 def _record_episodes(task, episodes, out: Path, partial: Path, state: dict, *, seed, obs, cameras, image_size,
                      max_steps, max_attempts, overwrite, progress, gains) -> dict:
     from sril_trl.envs import run_expert
@@ -155,20 +180,7 @@ def _record_episodes(task, episodes, out: Path, partial: Path, state: dict, *, s
             )
             state["attempts"] += 1
             if success:
-                episode.pop(("next", "observation", "image"), None)
-                final = partial / f"ep_{index:05d}"
-                tmp = partial / f".ep_{index:05d}.tmp"
-                shutil.rmtree(tmp, ignore_errors=True)
-                shutil.rmtree(final, ignore_errors=True)
-                try:
-                    write_memmap(episode, tmp)
-                    os.replace(tmp, final)
-                except BaseException as err:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                    failure = write_error(err, final, "the partial episode was removed", "episode")
-                    if failure is not None:
-                        raise failure from None
-                    raise
+                write_partial_episode(episode, partial, index)
                 state["kept_seeds"].append(episode_seed)
                 bar.update(1)
             else:
@@ -179,9 +191,7 @@ def _record_episodes(task, episodes, out: Path, partial: Path, state: dict, *, s
     finally:
         bar.close()
 
-    data = torch.cat(
-        [TensorDict.load_memmap(partial / f"ep_{i:05d}").clone() for i in range(episodes)], 0
-    )
+    data = load_partial_episodes(partial, episodes)
     kept = state["kept_seeds"][:episodes]
     if len(state["kept_seeds"]) > episodes:
         logger.info("%s holds %d episodes, %d requested: keeping the first %d (seeds %s)",
