@@ -253,3 +253,20 @@ def test_demo_flags_keep_the_demo_bench_config(monkeypatch, tmp_path):
     assert list(cfg.policy) == ["nheads", "enc_layers", "ff_dim"]  # summary.json's order
     main(["demo", "--out", str(tmp_path), "--jobs", "1", "--nheads", "2", "--dropout", "0.0"])
     assert seen[1].policy == {"nheads": 2, "enc_layers": 2, "ff_dim": 256, "dropout": 0.0}
+
+
+def test_the_offload_flags_are_spelled_alike_by_every_command():
+    from sril_trl.cli import build_parser
+    from sril_trl.cli.bench import config_from_args as bench_config
+    from sril_trl.cli.eval import offload_kwargs
+
+    parser = build_parser()
+    flags = ["--m", "-0.02", "--cot", "0.7", "--mced", "3", "--mcod", "5"]
+    expected = {"m": -0.02, "cot": 0.7, "mced": 3, "mcod": 5}
+    assert offload_kwargs(parser.parse_args(["eval", "--run", "r", "--task", "transfer_cube", *flags])) == expected
+    assert offload_kwargs(parser.parse_args(["sweep-cot", "--run", "r", "--task", "transfer_cube", *flags])) == expected
+    bench = parser.parse_args(["bench", "--offload", '{"cot": 0.5, "mced": 2}', "--cot", "0.7"])
+    assert bench_config(bench).offload == {"cot": 0.7, "mced": 2}  # a flag overrides the JSON
+    sweep = parser.parse_args(["latency-sweep", "--task", "transfer_cube", "--act-run", "a", *flags])
+    assert offload_kwargs(sweep) == expected
+    assert offload_kwargs(parser.parse_args(["eval", "--run", "r", "--task", "transfer_cube"])) == {}

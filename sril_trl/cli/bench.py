@@ -4,6 +4,7 @@ from __future__ import annotations
 import shlex
 import sys
 
+from sril_trl.cli.eval import add_offload_arguments, offload_kwargs
 from sril_trl.cli.common import comma_list, json_object, positive_int
 from sril_trl.cli.train import POLICY_FLAGS, add_policy_arguments, policy_arguments
 from sril_trl.modules.config import PolicyConfig, field_default
@@ -50,6 +51,7 @@ def register(sub) -> None:
                    help="the sril row uses COT/MCOD picked on validation seeds (sril calibrate) per checkpoint")
     p.add_argument("--calibrate-episodes", type=int, default=20, help="validation episodes per calibration setting")
     p.add_argument("--offload", type=json_object, default={}, help='JSON SRILOffload kwargs for the sril row')
+    add_offload_arguments(p)  # the same flags as sril eval; they override --offload
     p.add_argument("--task-offload", type=json_object, default={},
                    help='JSON per-task SRILOffload kwargs, e.g. \'{"transfer_cube": {"cot": 0.8}}\'')
     p.add_argument("--workers", type=positive_int, default=1,
@@ -84,7 +86,8 @@ def config_from_args(args):
         downsample=args.downsample, gains=[g.replace(";", ",") for g in args.gains],
         sril_gains=None if args.sril_gains is None else [g.replace(";", ",") for g in args.sril_gains],
         calibrate=args.calibrate,
-        calibrate_episodes=args.calibrate_episodes, offload=args.offload, task_offload=args.task_offload,
+        calibrate_episodes=args.calibrate_episodes, offload={**args.offload, **offload_kwargs(args)},
+        task_offload=args.task_offload,
         root=args.root, cache=args.cache, cameras=settings["cameras"], image_size=settings["image_size"],
         workers=args.workers, train_jobs=args.train_jobs,
     )

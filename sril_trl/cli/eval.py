@@ -5,19 +5,28 @@ import json
 from pathlib import Path
 
 from sril_trl.cli.common import add_gains_argument, add_latency_arguments, positive_int
+from sril_trl.cli.config_args import add_config_arguments, config_kwargs
 from sril_trl.cli.train import add_sampler_arguments, apply_sampler_arguments
 
 
+#: the SRILOffload settings every command that executes a policy takes as flags (from OffloadConfig's fields)
+OFFLOAD_FLAGS = ("m", "cot", "mced", "mcod")
+
+
 def add_offload_arguments(p) -> None:
+    """``--m --cot --mced --mcod``, derived from :class:`~sril_trl.transforms.offload_config.OffloadConfig`
+    (shared by ``eval``, ``sweep-cot``, ``bench`` and ``latency-sweep``)."""
+    from sril_trl.transforms.offload_config import OffloadConfig
+
     g = p.add_argument_group("SRILOffload (defaults: the mode's presets)")
-    g.add_argument("--m", type=float, default=None, help="ensemble weight exponent, w_k = exp(-m k), k=0 newest")
-    g.add_argument("--cot", type=float, default=None, help="cognitive offloading threshold in (0, 1]")
-    g.add_argument("--mced", type=int, default=None, help="minimum predictions covering the next step")
-    g.add_argument("--mcod", type=int, default=None, help="maximum offloaded steps in a row")
+    add_config_arguments(g, OffloadConfig, only=OFFLOAD_FLAGS)
 
 
 def offload_kwargs(args) -> dict:
-    return {k: getattr(args, k) for k in ("m", "cot", "mced", "mcod") if getattr(args, k) is not None}
+    """The offload flags given on the command line (the others are left to the mode's presets)."""
+    from sril_trl.transforms.offload_config import OffloadConfig
+
+    return config_kwargs(args, OffloadConfig, only=OFFLOAD_FLAGS)
 
 
 def register(sub) -> None:

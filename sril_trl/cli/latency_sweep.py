@@ -4,6 +4,7 @@ from __future__ import annotations
 import shlex
 import sys
 
+from sril_trl.cli.eval import add_offload_arguments, offload_kwargs
 from sril_trl.cli.common import comma_list, delay_type, json_object, positive_int
 
 _strs = comma_list(str, "the list")
@@ -41,6 +42,7 @@ def register(sub) -> None:
     p.add_argument("--gains", default=None, help="servos of every row (default: each checkpoint's own)")
     p.add_argument("--offload", type=json_object, default={}, help='JSON SRILOffload kwargs of the sril rows, '
                    'e.g. \'{"cot": 0.8}\'')
+    add_offload_arguments(p)  # the same flags as sril eval; they override --offload
     p.add_argument("--no-calibration", action="store_true",
                    help="sril rows: ignore RUN/calibration.json (sril calibrate) and use the mode's defaults")
     p.add_argument("--workers", type=positive_int, default=1,
@@ -59,7 +61,7 @@ def run(args) -> int:
     cfg = LatencySweepConfig(
         task=args.task, runs=runs, name=args.name, variants=args.variants, executions=args.executions,
         delays=args.delays, episodes=args.episodes, eval_seed=args.seed, max_steps=args.max_steps, gains=args.gains,
-        offload=args.offload, calibration=not args.no_calibration, root=args.root,
+        offload={**args.offload, **offload_kwargs(args)}, calibration=not args.no_calibration, root=args.root,
         workers=args.workers,
     )
     summary = run_latency_sweep(cfg, command="sril " + shlex.join(sys.argv[1:]))
