@@ -1,7 +1,9 @@
 """Accelerated demo datasets: one of the acceleration transforms applied to a dataset on disk.
 
 Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
-``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"entropy"`` (entropy-guided, in the manner of
+``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
+casual ones, labelled by SPAM's intention, :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase``
+parameters; e.g. ``"phase2-4"``), ``"entropy"`` (entropy-guided, in the manner of
 DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos), ``"idle"`` (pause removal,
 :class:`~sril_trl.transforms.idle.IdleRemoval`, with ``idle`` parameters), and stages joined by ``+``
 (``"idle+stride3"``: pauses removed first, then every third remaining step,
@@ -21,7 +23,7 @@ Examples:
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'strideN' (N >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -40,7 +42,7 @@ __all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "ACCEL
 
 logger = logging.getLogger(__name__)
 
-ACCELERATION_METHODS = ("spam", "strideN", "entropy", "idle", "idle+strideN")
+ACCELERATION_METHODS = ("spam", "strideN", "phaseP-C", "entropy", "idle", "idle+strideN")
 
 
 def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
@@ -61,9 +63,11 @@ def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
 
 
 def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entropy: dict | None = None,
-                     samples: int = 16, seed: int = 0, idle: dict | None = None) -> EpisodeDownsample:
+                     samples: int = 16, seed: int = 0, idle: dict | None = None,
+                     phase: dict | None = None) -> EpisodeDownsample:
     """The (unfitted) transform of ``method``; ``proxy``: the ACT run (or policy) of ``"entropy"``; ``idle``:
-    :class:`~sril_trl.transforms.idle.IdleRemoval` parameters."""
+    :class:`~sril_trl.transforms.idle.IdleRemoval` parameters; ``phase``: the other
+    :class:`~sril_trl.transforms.phase.PhaseDownsample` parameters of ``"phaseP-C"``."""
     if isinstance(method, str) and "+" in method:
         from sril_trl.transforms.idle import ChainDownsample
 
@@ -71,7 +75,7 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
         if "" in stages or any("+" in s for s in stages):
             raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
         return ChainDownsample(*(make_accelerator(s, spam=spam, proxy=proxy, entropy=entropy, samples=samples,
-                                                  seed=seed, idle=idle) for s in stages))
+                                                  seed=seed, idle=idle, phase=phase) for s in stages))
     if method == "idle":
         from sril_trl.transforms.idle import IdleRemoval
 
@@ -81,6 +85,11 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     match = re.fullmatch(r"stride(\d+)", method)
     if match and int(match.group(1)) >= 1:
         return StrideDownsample(int(match.group(1)))
+    match = re.fullmatch(r"phase(\d+)-(\d+)", method)
+    if match and min(int(match.group(1)), int(match.group(2))) >= 1:
+        from sril_trl.transforms.phase import PhaseDownsample
+
+        return PhaseDownsample(int(match.group(1)), int(match.group(2)), **(phase or {}))
     if method == "entropy":
         if proxy is None:
             raise ValueError("entropy-guided acceleration needs a proxy ACT checkpoint (proxy=RUN, --proxy RUN)")
@@ -88,7 +97,8 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
 
 
-_EXPECTED = "expected 'spam', 'strideN' (N >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')"
+_EXPECTED = ("expected 'spam', 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by "
+             "'+' (e.g. 'idle+stride3')")
 
 
 def downsample_dataset(

@@ -196,4 +196,4 @@ class ChainDownsample(EpisodeDownsample):
 def _stage_name(stage: EpisodeDownsample) -> str:
     if isinstance(stage, StrideDownsample):
         return f"stride{stage.stride}"
-    return stage.method
+    return getattr(stage, "name", stage.method)
