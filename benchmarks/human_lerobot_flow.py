@@ -158,8 +158,9 @@ def evaluate_row(args, run: Path, variant: str, max_steps: int, gains) -> dict:
 
     cfg = args.cfg
     result = args.out / "evals" / f"{variant}_{run.name}.json"
-    settings = store.eval_settings(run, episodes=cfg["episodes"], eval_seed=100_000, max_steps=max_steps, gains=gains,
-                                   mode=variant, offload={}, calibration=variant == "sril")
+    settings = store.eval_settings(run, task=args.task, episodes=cfg["episodes"], eval_seed=100_000,
+                                   max_steps=max_steps, gains=gains, mode=variant, offload={},
+                                   calibration=variant == "sril")
     cached = store.cached_report(result, settings, stale="evaluate")
     if cached is not None:
         return cached

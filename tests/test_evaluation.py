@@ -62,7 +62,7 @@ def test_evaluate_counts_calls_per_variant():
         ep = report["episodes"][0]
         assert ep["control_steps"] == 12 and ep["policy_calls"] == calls
         assert ep["loop_time_s"] >= 12 * 0.02 - 1e-9
-    assert chunk["seeds"] == [100_000, 100_001]
+    assert chunk["seeds"] == [100_000, 100_001] and chunk["max_steps"] == 12  # the limit it ran under
     assert [e["seed"] for e in chunk["episodes"]] == [100_000, 100_001]
     # the same policy, seeds and steps: sril that never offloads executes exactly act_te's actions
     assert never["episodes"][0]["max_stage"] == te["episodes"][0]["max_stage"]

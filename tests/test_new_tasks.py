@@ -229,5 +229,26 @@ def test_expert_replay_succeeds_and_ends_in_stage_4(task):
         episode, success = run_expert(task, seed)
         stage = episode["next", "stage"][:, 0]
         assert success, (task, seed, stage.max())
-        assert episode.batch_size == (TASKS[task].max_steps,)
+        assert episode.batch_size == (TASKS[task].demo_length,)  # as long as before the limit was raised
         assert int(stage[-1]) == 4  # the success state persists to the end of the episode
+
+
+def test_episode_limits_follow_the_rule():
+    """ceil(1.8 x the expert's mean first-success step / 50) x 50 for the tasks of this library (transfer cube's
+    400 is the same rule); insertion keeps ACT's 400; the demos of a raised limit keep their old length."""
+    import math
+
+    expert = {"transfer_cube": 219.8, "bimanual_extraction": 306.9, "bimanual_stack": 403.9,
+              "transfer_restore": 447.5, "bimanual_restore": 545.0}  # benchmarks/early_success.py
+    for task, step in expert.items():
+        assert TASKS[task].max_steps == math.ceil(1.8 * step / 50) * 50, task
+    assert {t: TASKS[t].max_steps for t in expert} == {"transfer_cube": 400, "bimanual_extraction": 600,
+                                                       "bimanual_stack": 750, "transfer_restore": 850,
+                                                       "bimanual_restore": 1000}
+    assert TASKS["bimanual_insertion"].max_steps == 400
+    assert {t: TASKS[t].demo_length for t in expert} == {"transfer_cube": 400, "bimanual_extraction": 400,
+                                                         "bimanual_stack": 500, "transfer_restore": 500,
+                                                         "bimanual_restore": 600}
+    from sril_trl.envs import make_env
+
+    assert make_env("bimanual_stack", seed=0).max_steps == 750

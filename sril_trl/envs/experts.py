@@ -48,6 +48,8 @@ def ee_rollout(task_name: str, seed: int, max_steps: int | None = None):
         (joint_trajectory [T, 14], object_poses, max_stage): joint targets for a replay (ACT: the
         qpos observed before each step, grippers replaced by their normalized commands).
     """
+    if max_steps is None:
+        max_steps = get_task(task_name).demo_length
     env = AlohaEnv(task_name, control="ee", seed=seed, max_steps=max_steps, terminate_on_success=False)
     td = env.reset()
     poses = td["observation", "env_state"].double().numpy()

@@ -280,7 +280,7 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
 def _settings(cfg: BenchConfig, task: str, variant: str, run: Path, gains: ServoGains) -> dict:
     """The settings an evaluation of the bench is cached with (:func:`~sril_trl.evaluation.store.eval_settings`)."""
     mode = ROWS[variant][1]
-    return store.eval_settings(run, episodes=cfg.episodes, eval_seed=cfg.eval_seed, max_steps=cfg.max_steps,
+    return store.eval_settings(run, task=task, episodes=cfg.episodes, eval_seed=cfg.eval_seed, max_steps=cfg.max_steps,
                                gains=gains, mode=mode, offload={**cfg.offload, **cfg.task_offload.get(task, {})},
                                calibration=cfg.calibrate)
 

@@ -175,7 +175,7 @@ def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
 
 def _settings(cfg: LatencySweepConfig, variant: str, run: Path, gains, execution: str, delay) -> dict:
     """What decides an evaluation's result besides (variant, execution, delay): checked on reuse."""
-    return store.eval_settings(run, episodes=cfg.episodes, eval_seed=cfg.eval_seed, max_steps=cfg.max_steps,
+    return store.eval_settings(run, task=cfg.task, episodes=cfg.episodes, eval_seed=cfg.eval_seed, max_steps=cfg.max_steps,
                                gains=gains, mode=ROWS[variant][1], offload=cfg.offload,
                                calibration=cfg.calibration, execution=execution, delay=delay)
 

@@ -170,7 +170,8 @@ def evaluate(
     :mod:`sril_trl.transforms.latency`; ``delay="measured"`` warms the policy up with one call first).
 
     Returns ``{"task", "variant", "offload", "policy", "gains" (the servos run on), "train_data" (the servos of
-    the training observations and whether they were recorded or re-simulated, from the checkpoint), "episodes":
+    the training observations and whether they were recorded or re-simulated, from the checkpoint),
+    "max_steps" (the step limit, the task's own unless ``max_steps`` is given), "seeds", "episodes":
     [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
     episode as MP4/GIF (rendered from the ``top`` camera; offloaded steps repeat the last frame).
@@ -212,6 +213,7 @@ def evaluate(
             _save_video(rollout, video)
         bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
     offload = env.transform.config
+    limit = env.base_env.max_steps
     env.close()
     if distributed.world_size() > 1:  # every rank's episodes, in seed order, on rank 0
         shares = distributed.gather_to_main(results)
@@ -232,6 +234,7 @@ def evaluate(
         # the servos its training observations come from, and whether recorded or re-simulated on them
         "train_data": getattr(policy, "train_data", None),
         "feedforward": feedforward,
+        "max_steps": limit,  # the step limit every episode ran under
         "seeds": [seed, seed + episodes - 1],
         "episodes": [r.to_dict() for r in results],
         "summary": aggregate(results, task_obj.columns),

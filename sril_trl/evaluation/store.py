@@ -6,24 +6,27 @@ run resumes), hold the folder's lock while they run (:func:`results_lock`, one
 (``summary.json`` from :func:`run_summary`, ``table.md`` and a plot).
 
 The cache rule (:func:`cached_report`): an evaluation JSON carries the settings that made it
-(``"sweep_settings"``, from :func:`eval_settings`: checkpoint, episodes, first seed, episode length, servos,
+(``"sweep_settings"``, from :func:`eval_settings`: checkpoint, episodes, first seed, the episode's step limit
+(the task's own when none is given: the number, so that a changed task limit is a different setting), servos,
 the offloading rows' SRILOffload kwargs and whether they use the checkpoint's calibration, the sync
 timeline of a delayed sync evaluation); it is reused only when they equal the settings asked for, never
 because it exists. Otherwise the latency sweep stops with a :class:`StaleResultError` naming the file and both
 settings, and the bench evaluates the row again (logging what differs), overwriting the file. One exception
 keeps committed results readable: a bench evaluation written before the settings were recorded (``legacy=True``,
 the bench's names) has none; it is accepted when what it records itself agrees (its episodes, first seed and
-servos; not its checkpoint path, since benches share their baselines' evaluations).
+servos; not its checkpoint path, since benches share their baselines' evaluations). A cache that recorded the
+task's default limit as ``None`` (before the limit itself was recorded) is read with the limit the task had
+then (:data:`LIMITS_WHEN_NULL`).
 
 Examples:
     >>> import tempfile
     >>> from pathlib import Path
     >>> from sril_trl.evaluation.store import StaleResultError, cached_report, eval_settings, save_report
     >>> path = Path(tempfile.mkdtemp()) / "evals" / "act_te_s0.json"
-    >>> asked = eval_settings("runs/act_s0", episodes=2, eval_seed=100, max_steps=None, gains=None,
-    ...                       mode="act_te", offload={"cot": 0.8}, calibration=True)
-    >>> asked["offload"], asked["calibration"]  # only the offloading rows offload
-    ({}, False)
+    >>> asked = eval_settings("runs/act_s0", task="transfer_cube", episodes=2, eval_seed=100, max_steps=None,
+    ...                       gains=None, mode="act_te", offload={"cot": 0.8}, calibration=True)
+    >>> asked["offload"], asked["calibration"], asked["max_steps"]  # only the offloading rows offload
+    ({}, False, 400)
     >>> cached_report(path, asked) is None  # nothing cached yet
     True
     >>> save_report(path, {"seeds": [100, 101], "episodes": [{}, {}]}, asked)
@@ -52,7 +55,7 @@ from sril_trl.files.lock import output_lock
 from sril_trl.errors import UserError
 from sril_trl.transforms.latency import SYNC_TIMELINE
 
-__all__ = ["SETTINGS_KEY", "StaleResultError", "eval_settings", "cached_report", "differences", "save_report",
+__all__ = ["SETTINGS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report", "differences", "save_report",
            "results_lock", "run_summary", "write_summary"]
 
 logger = logging.getLogger(__name__)
@@ -61,17 +64,32 @@ logger = logging.getLogger(__name__)
 SETTINGS_KEY = "sweep_settings"
 
 
+#: each task's step limit while the caches recorded "the task's default" as ``max_steps: None`` (until
+#: 2026-12-18); a null read from a cache means this, whatever the task's limit is now
+LIMITS_WHEN_NULL = {"transfer_cube": 400, "bimanual_insertion": 400, "bimanual_extraction": 400,
+                    "bimanual_stack": 500, "transfer_restore": 500, "bimanual_restore": 600,
+                    "conveyor_handover": 650}
+
+
 class StaleResultError(UserError, ValueError):
     """A cached evaluation was made with other settings than the ones asked for."""
 
 
-def eval_settings(checkpoint, *, episodes: int, eval_seed: int, max_steps: int | None, gains, mode: str,
-                  offload: dict, calibration: bool, execution: str = "sync", delay=0) -> dict:
+def episode_limit(task: str, max_steps: int | None) -> int:
+    """The step limit an evaluation of ``task`` runs under: ``max_steps``, else the task's own."""
+    from sril_trl.envs.tasks import get_task
+
+    return int(max_steps) if max_steps is not None else int(get_task(task).max_steps)
+
+
+def eval_settings(checkpoint, *, task: str, episodes: int, eval_seed: int, max_steps: int | None, gains,
+                  mode: str, offload: dict, calibration: bool, execution: str = "sync", delay=0) -> dict:
     """What decides an evaluation's result besides its row (variant, execution, delay): checked on reuse.
-    ``gains``: the servos run on (a :class:`~sril_trl.envs.control.ServoGains`, or None for the checkpoint's
-    own); ``offload`` and ``calibration`` count for the offloading mode (``"sril"``) only."""
+    ``max_steps``: the limit asked for (None: the task's, recorded as its number); ``gains``: the servos run
+    on (a :class:`~sril_trl.envs.control.ServoGains`, or None for the checkpoint's own); ``offload`` and
+    ``calibration`` count for the offloading mode (``"sril"``) only."""
     settings = {"checkpoint": str(checkpoint), "episodes": episodes, "eval_seed": eval_seed,
-                "max_steps": max_steps, "gains": None if gains is None else gains.name,
+                "max_steps": episode_limit(task, max_steps), "gains": None if gains is None else gains.name,
                 "offload": dict(offload) if mode == "sril" else {},
                 "calibration": calibration and mode == "sril"}
     if execution == "sync" and delay != 0:  # refuses a result of the old sync, which skipped the waited steps
@@ -88,7 +106,18 @@ def _recorded_facts(report: dict, settings: dict) -> tuple[dict, dict]:
         recorded["eval_seed"], wanted["eval_seed"] = report["seeds"][0], settings["eval_seed"]
     if report.get("gains") and settings.get("gains") is not None:
         recorded["gains"], wanted["gains"] = report["gains"].get("name"), settings["gains"]
+    if report.get("max_steps") is not None:
+        recorded["max_steps"], wanted["max_steps"] = report["max_steps"], settings["max_steps"]
     return recorded, wanted
+
+
+def _null_limit(stored: dict, report: dict) -> dict:
+    """``stored`` with a ``max_steps`` of None (the task's default, as caches wrote it until 2026-12-18) replaced
+    by that default's number then (:data:`LIMITS_WHEN_NULL`)."""
+    if "max_steps" not in stored or stored["max_steps"] is not None or "task" not in report:
+        return stored
+    task = report["task"]
+    return {**stored, "max_steps": LIMITS_WHEN_NULL.get(task) or episode_limit(task, None)}
 
 
 def differences(stored: dict | None, settings: dict) -> str:
@@ -123,6 +152,8 @@ def cached_report(path: Path, settings: dict, *, legacy: bool = False, stale: st
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON ({err}); remove it to evaluate again") from None
     stored = report.get(SETTINGS_KEY)
+    if stored is not None:
+        stored = _null_limit(stored, report)
     if stored is None and legacy:
         recorded, wanted = _recorded_facts(report, settings)
         stored, settings = (recorded, wanted) if recorded != wanted else (settings, settings)

@@ -116,7 +116,13 @@ class Task:
         scene_xml: gym-aloha scene file per control mode ("joint", "ee") the scene is built from.
         object_joints: names of the objects' free joints, in ``env_state`` order (7 qpos each).
         columns: the two Table I columns as (name, minimum stage).
-        max_steps: episode length (control steps of DT = 0.02 s).
+        max_steps: the episode's step limit (control steps of DT = 0.02 s). The rule for the tasks of this
+            library: about 1.8x the scripted expert's mean first-success step, rounded up to 50 steps
+            (``ceil(1.8 * expert / 50) * 50``: transfer cube's 400 = ACT's own limit); ACT's two tasks keep
+            ACT's limits (insertion 400) for comparability with the paper.
+        demo_steps: the length of a scripted demonstration (default: ``max_steps``); a task whose limit was
+            raised keeps its demos as long as before (the expert's last waypoint), so that its datasets and
+            training data do not change with the limit.
     """
 
     name: ClassVar[str]
@@ -125,6 +131,12 @@ class Task:
     object_joints: ClassVar[tuple[str, ...]]
     columns: ClassVar[tuple[tuple[str, int], tuple[str, int]]]
     max_steps: ClassVar[int] = 400
+    demo_steps: ClassVar[int | None] = None
+
+    @property
+    def demo_length(self) -> int:
+        """Control steps of a scripted demonstration: ``demo_steps``, else ``max_steps``."""
+        return int(self.demo_steps or self.max_steps)
 
     @property
     def env_state_dim(self) -> int:

@@ -57,7 +57,8 @@ class BimanualExtraction(PropTask):
     }
     object_joints = ("red_peg_joint", "blue_socket_joint")
     columns = (("Grasp", 1), ("Extract", 3))
-    max_steps = 400
+    max_steps = 600  # 1.8x the expert's mean first-success step (306.9), rounded up to 50
+    demo_steps = 400  # the expert's demos end at its last waypoint, as before the limit was raised
     #: peg-centre offsets (m, socket frame) beyond which the peg is out of the tube: along its axis
     #: both half lengths + 5 mm; across it the tube's inner half width + the peg's half width + 2 mm
     axial_clear = PEG_HALF_LENGTH + SOCKET_HALF_LENGTH + 0.005

@@ -93,7 +93,8 @@ class TransferRestore(_RestoreTask):
     name = "transfer_restore"
     paper_name = "Transfer and Restore"
     columns = (("Transfer", 3), ("Restore", 4))
-    max_steps = 500
+    max_steps = 850  # 1.8x the expert's mean first-success step (447.5), rounded up to 50
+    demo_steps = 500  # the expert's demos end at its last waypoint, as before the limit was raised
 
     def sample_object_poses(self, rng):
         cube = uniform_pose(rng, (0.0, 0.2), (0.4, 0.6), CUBE_HALF)  # ACT's transfer-cube range
@@ -177,7 +178,8 @@ class BimanualRestore(_RestoreTask):
     name = "bimanual_restore"
     paper_name = "Bimanual Restore"
     columns = (("Restore", 2), ("Homing", 4))
-    max_steps = 600
+    max_steps = 1000  # 1.8x the expert's mean first-success step (545.0), rounded up to 50
+    demo_steps = 600  # the expert's demos end at its last waypoint, as before the limit was raised
     #: tolerance (rad) on each arm joint for "back at the start pose"
     home_tol = 0.1
     #: expert: how high the box is lifted, where along the front wall the left gripper pinches it and

@@ -48,7 +48,8 @@ class BimanualStack(PropTask):
     remove_bodies = ("box",)
     object_joints = ("red_cube_joint", "blue_cube_joint")
     columns = (("Pick", 2), ("Stack", 4))
-    max_steps = 500
+    max_steps = 750  # 1.8x the expert's mean first-success step (403.9), rounded up to 50
+    demo_steps = 500  # the expert's demos end at its last waypoint, as before the limit was raised
     #: tolerance (m) on the red cube's distance to the table centre
     centre_tol = 0.05
 

@@ -1,0 +1,209 @@
+"""ACT (TE)'s success against its training budget, one training per curve (issue 29.1).
+
+For each task, model config and demo count: record the demos (scripted expert, stock servos, seeds 0..),
+train ACT once up to the largest of ``--steps`` while keeping a copy of the weights at every other one
+(``TrainConfig.save_at``: ``RUN/steps/<step>``), and evaluate every point as ACT (TE) on *validation* seeds
+(200000.., ``--episodes`` per point; the reported seeds 100000.. are left for the rows that use the chosen
+budget). Every stage is cached under ``--work`` / ``--out`` (an interrupted training resumes from its
+``checkpoint.pt``, a finished evaluation is not run again), so the command can be repeated until done.
+
+Writes to ``--out``: ``summary.json`` (one row per point: task, config, demos, step, success and its 95%
+interval; and per task the budget chosen), ``table.md`` and ``<task>.png`` (success against training steps,
+one line per config and demo count). The choice: the cheapest point (fewest demos, the smaller model, fewest
+steps, in that order) within ``--within`` points (default 5) of the task's best point.
+
+    python benchmarks/learning_curve.py --tasks bimanual_stack --configs small,large --demos 50,100 \\
+        --steps 3000,10000,30000 --episodes 20
+
+``--smoke``: a tiny model, 2 demos, steps 2,4, 1 episode of 10 steps (a minutes-long check of every stage).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+
+#: the model configs of a curve: "small" is the bench's (docs/results.md), "large" twice as wide and deep
+CONFIGS = {
+    "small": dict(chunk_size=50, d_model=128, policy={"nheads": 4, "enc_layers": 2, "ff_dim": 256}),
+    "large": dict(chunk_size=50, d_model=256, policy={"nheads": 8, "enc_layers": 4, "ff_dim": 1024}),
+    "tiny": dict(chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1, "dec_layers": 1, "ff_dim": 32}),
+}
+TRAIN = dict(batch_size=16, lr=3e-4)
+VALIDATION_SEED = 200_000
+
+logger = logging.getLogger("learning_curve")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="bimanual_stack")
+    p.add_argument("--configs", default="small", help=f"comma-separated, of {sorted(CONFIGS)}")
+    p.add_argument("--demos", default="50", help="comma-separated demo counts")
+    p.add_argument("--steps", default="3000,10000,30000", help="comma-separated training steps (the curve's points)")
+    p.add_argument("--episodes", type=int, default=20, help="validation episodes per point")
+    p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--within", type=float, default=5.0, help="points of success from the best the choice may lose")
+    p.add_argument("--work", type=Path, default=Path("runs/curves"))
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results/learning_curves"))
+    p.add_argument("--smoke", action="store_true")
+    args = p.parse_args(argv)
+    split = lambda text, cast=str: [cast(v) for v in text.split(",") if v]  # noqa: E731
+    args.tasks, args.configs = split(args.tasks), split(args.configs)
+    args.demos, args.steps = split(args.demos, int), sorted(split(args.steps, int))
+    if args.smoke:
+        args.configs, args.demos, args.steps, args.episodes, args.max_steps = ["tiny"], [2], [2, 4], 1, 10
+    unknown = [c for c in args.configs if c not in CONFIGS]
+    if unknown:
+        p.error(f"unknown configs {unknown}; expected some of {sorted(CONFIGS)}")
+    if not args.steps or args.steps[0] < 1 or args.episodes < 1 or not args.demos or min(args.demos) < 1:
+        p.error("--steps, --demos and --episodes must be positive")
+    return args
+
+
+def demos(args, task: str, count: int) -> Path:
+    from sril_trl.data import record_demos
+
+    path = args.work / "data" / f"{task}_{count}"
+    if not (path / "meta.json").exists():
+        record_demos(task, count, path, obs="state", seed=0, overwrite=True)
+    return path
+
+
+def train_curve(args, task: str, config: str, count: int) -> Path:
+    """One training to the last point, keeping the others; returns its run folder."""
+    from sril_trl.train import TrainConfig, train
+
+    run = args.work / "runs" / task / f"act_{config}_d{count}_s{args.seed}"
+    if not (run / "done.json").exists():
+        cfg = CONFIGS[config]
+        train(TrainConfig(data=str(demos(args, task, count)), preset="act", out=str(run), steps=args.steps[-1],
+                          save_at=list(args.steps[:-1]), chunk_size=cfg["chunk_size"], d_model=cfg["d_model"],
+                          policy=dict(cfg["policy"]), seed=args.seed, task=task, progress=True,
+                          resume=(run / "checkpoint.pt").exists(), **TRAIN))
+        (run / "done.json").write_text(json.dumps({"steps": args.steps[-1]}))
+    return run
+
+
+def point_run(run: Path, step: int, last: int) -> Path:
+    return run if step == last else run / "steps" / str(step)
+
+
+def evaluate_point(args, task: str, run: Path, name: str) -> dict:
+    from sril_trl.evaluation import store
+    from sril_trl.evaluation.api import evaluate
+    from sril_trl.modules import load_policy
+
+    result = args.out / "evals" / task / f"act_te_{name}.json"
+    settings = store.eval_settings(run, task=task, episodes=args.episodes, eval_seed=VALIDATION_SEED,
+                                   max_steps=args.max_steps, gains=None, mode="act_te", offload={},
+                                   calibration=False)
+    cached = store.cached_report(result, settings, stale="evaluate")
+    if cached is not None:
+        return cached
+    report = evaluate(load_policy(run, task=task), task, "act_te", episodes=args.episodes, seed=VALIDATION_SEED,
+                      max_steps=args.max_steps, progress=False)
+    report["checkpoint"] = str(run)
+    store.save_report(result, report, settings)
+    return report
+
+
+def choose(rows: list[dict], within: float) -> dict:
+    """The cheapest row (fewest demos, then the smaller model, then fewest steps) within ``within`` points of
+    the best success."""
+    best = max(r["success_rate"] for r in rows)
+    size = {name: i for i, name in enumerate(["tiny", "small", "large"])}
+    eligible = [r for r in rows if r["success_rate"] >= best - within / 100 - 1e-12]
+    pick = min(eligible, key=lambda r: (r["demos"], size.get(r["config"], 9), r["step"]))
+    return {**{k: pick[k] for k in ("config", "demos", "step", "success_rate")}, "best_success_rate": best}
+
+
+def merged_summary(path: Path, command: str, rows: list[dict], within: float) -> dict:
+    """This run's rows merged into the summary at ``path`` (a point measured again replaces its old row), with
+    every task's choice made again."""
+    old = json.loads(path.read_text()) if path.exists() else {"commands": [], "rows": []}
+    key = lambda r: (r["task"], r["config"], r["demos"], r["seed"], r["step"])  # noqa: E731
+    new = {key(r) for r in rows}
+    merged = sorted([r for r in old["rows"] if key(r) not in new] + rows, key=key)
+    tasks = dict.fromkeys(r["task"] for r in merged)
+    return {"commands": list(dict.fromkeys([*old["commands"], command])), "within": within,
+            "configs": CONFIGS, "train": TRAIN, "rows": merged,
+            "chosen": {t: choose([r for r in merged if r["task"] == t], within) for t in tasks}}
+
+
+def table(summary: dict) -> str:
+    lines = ["| task | config | demos | training steps | success | 95% interval | episodes |",
+             "|---|---|---:|---:|---:|---|---:|"]
+    for r in summary["rows"]:
+        lo, hi = r["success_ci95"]
+        lines.append(f"| {r['task']} | {r['config']} | {r['demos']} | {r['step']} | {r['success_rate']:.0%} | "
+                     f"{lo:.0%}-{hi:.0%} | {r['episodes']} |")
+    lines += ["", f"(ACT (TE), validation seeds {VALIDATION_SEED}..; the choice: the cheapest point within "
+              f"{summary['within']:g} points of the task's best)", ""]
+    for task, pick in summary["chosen"].items():
+        lines.append(f"- {task}: {pick['config']}, {pick['demos']} demos, {pick['step']} steps "
+                     f"({pick['success_rate']:.0%}; best {pick['best_success_rate']:.0%})")
+    return "\n".join(lines) + "\n"
+
+
+def plot(summary: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for task in dict.fromkeys(r["task"] for r in summary["rows"]):
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        rows = [r for r in summary["rows"] if r["task"] == task]
+        for key in dict.fromkeys((r["config"], r["demos"]) for r in rows):
+            line = [r for r in rows if (r["config"], r["demos"]) == key]
+            ax.errorbar([r["step"] for r in line], [100 * r["success_rate"] for r in line], marker="o", capsize=3,
+                        yerr=[[100 * (r["success_rate"] - r["success_ci95"][0]) for r in line],
+                              [100 * (r["success_ci95"][1] - r["success_rate"]) for r in line]],
+                        label=f"{key[0]}, {key[1]} demos")
+        ax.set(xscale="log", xlabel="training steps", ylabel="ACT (TE) success (%)", ylim=(0, 100), title=task)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"{task}.png", dpi=120)
+        plt.close(fig)
+
+
+def main(argv=None) -> int:
+    from sril_trl.data.demos import atomic_write_json
+    from sril_trl.evaluation.metrics import wilson_interval
+
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(1)
+    rows = []
+    for task in args.tasks:
+        for count in args.demos:
+            for config in args.configs:
+                run = train_curve(args, task, config, count)
+                for step in args.steps:
+                    report = evaluate_point(args, task, point_run(run, step, args.steps[-1]),
+                                            f"{config}_d{count}_s{args.seed}_{step}")
+                    wins = sum(bool(e["success"]) for e in report["episodes"])
+                    n = len(report["episodes"])
+                    rows.append({"task": task, "config": config, "demos": count, "seed": args.seed, "step": step,
+                                 "episodes": n, "success_rate": wins / n, "success_ci95": list(wilson_interval(wins, n)),
+                                 "max_steps": report.get("max_steps")})
+                    logger.info("%s %s %d demos, %d steps: %d/%d", task, config, count, step, wins, n)
+    command = "python benchmarks/learning_curve.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    summary = merged_summary(args.out / "summary.json", command, rows, args.within)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(summary, args.out / "summary.json")
+    commands = "".join(f"    {c}\n" for c in summary["commands"])
+    (args.out / "table.md").write_text(f"Commands:\n\n{commands}\n" + table(summary))
+    plot(summary, args.out)
+    sys.stdout.write(table(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
