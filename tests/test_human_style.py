@@ -1,18 +1,15 @@
 """Human-style demos (slowed, paused, hesitant) and the stages of benchmarks/human_lerobot_flow.py at tiny size."""
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from benchmark_scripts import load_benchmark
 
 from sril_trl import keys
 from sril_trl.data import load_episodes, load_meta
 from sril_trl.data.human_style import humanize_targets, record_human_style_demos
 from sril_trl.transforms import IdleRemoval
 from sril_trl.transforms.idle import still_steps
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def expert_like(T=200):
@@ -63,10 +60,7 @@ def test_bad_settings(kwargs, message, tmp_path):
 
 
 def _flow():
-    spec = importlib.util.spec_from_file_location("human_lerobot_flow", ROOT / "benchmarks" / "human_lerobot_flow.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("human_lerobot_flow")
 
 
 @pytest.fixture(scope="module")
