@@ -54,6 +54,10 @@ def test_a_legacy_report_is_checked_against_the_limit_it_records(tmp_path):
                                 "max_steps": 500}))
     assert cached_report(path, settings(max_steps=500), legacy=True)["seeds"] == [100, 101]
     assert cached_report(path, settings(max_steps=750), legacy=True, stale="evaluate") is None
+    # one that records no limit ran under the task's limit of its time (stack: 500)
+    path.write_text(json.dumps({"task": "bimanual_stack", "seeds": [100, 101], "episodes": [{}, {}]}))
+    assert cached_report(path, settings(max_steps=500), legacy=True)["seeds"] == [100, 101]
+    assert cached_report(path, settings(max_steps=750), legacy=True, stale="evaluate") is None
 
 
 def test_a_new_cache_round_trips(tmp_path):

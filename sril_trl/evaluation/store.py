@@ -14,9 +14,9 @@ because it exists. Otherwise the latency sweep stops with a :class:`StaleResultE
 settings, and the bench evaluates the row again (logging what differs), overwriting the file. One exception
 keeps committed results readable: a bench evaluation written before the settings were recorded (``legacy=True``,
 the bench's names) has none; it is accepted when what it records itself agrees (its episodes, first seed and
-servos; not its checkpoint path, since benches share their baselines' evaluations). A cache that recorded the
-task's default limit as ``None`` (before the limit itself was recorded) is read with the limit the task had
-then (:data:`LIMITS_WHEN_NULL`).
+servos and step limit; not its checkpoint path, since benches share their baselines' evaluations). A cache that
+recorded the task's default limit as ``None``, or a report without a limit (both from before the limit itself
+was recorded), is read with the limit the task had then (:data:`LIMITS_WHEN_NULL`).
 
 Examples:
     >>> import tempfile
@@ -55,8 +55,8 @@ from sril_trl.files.lock import output_lock
 from sril_trl.errors import UserError
 from sril_trl.transforms.latency import SYNC_TIMELINE
 
-__all__ = ["SETTINGS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report", "differences", "save_report",
-           "results_lock", "run_summary", "write_summary"]
+__all__ = ["SETTINGS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report",
+           "differences", "save_report", "results_lock", "run_summary", "write_summary"]
 
 logger = logging.getLogger(__name__)
 
@@ -106,8 +106,11 @@ def _recorded_facts(report: dict, settings: dict) -> tuple[dict, dict]:
         recorded["eval_seed"], wanted["eval_seed"] = report["seeds"][0], settings["eval_seed"]
     if report.get("gains") and settings.get("gains") is not None:
         recorded["gains"], wanted["gains"] = report["gains"].get("name"), settings["gains"]
-    if report.get("max_steps") is not None:
-        recorded["max_steps"], wanted["max_steps"] = report["max_steps"], settings["max_steps"]
+    limit = report.get("max_steps")
+    if limit is None and "task" in report:  # written before reports recorded it: the task's limit of that time
+        limit = LIMITS_WHEN_NULL.get(report["task"])
+    if limit is not None and settings.get("max_steps") is not None:
+        recorded["max_steps"], wanted["max_steps"] = limit, settings["max_steps"]
     return recorded, wanted
 
 
