@@ -35,8 +35,10 @@ LEFT, RIGHT = 6, 13  # the gripper dims of the 14-dim command and of qpos (0 clo
 TABLE_Z = 0.05  # a cube centre below this rests on (or has fallen to) the table
 
 
-def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray) -> dict:
-    """One episode's furthest stage, its class and hand-over timings (steps)."""
+def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray, qpos: np.ndarray | None = None,
+             eeft: np.ndarray | None = None) -> dict:
+    """One episode's furthest stage, its class and hand-over timings (steps); with ``qpos`` and ``eeft``, the
+    left gripper's command, opening and force at the step the right command first opens after the touch."""
     out = {"max_stage": int(stage.max()), "steps": int(len(stage))}
     touched = np.flatnonzero(stage >= 2)
     if not len(touched):
@@ -58,6 +60,10 @@ def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray) -> dict:
         out["class"] = "cube dropped" if (cube_z[after:] < TABLE_Z).any() else "left misses"
     if len(left_closed) and len(right_open):
         out["close_to_open"] = int(right_open[0]) - int(left_closed[0])
+    if len(right_open) and qpos is not None and eeft is not None:
+        t = t2 + int(right_open[0])
+        out["left_at_right_open"] = {"command": round(float(action[t, LEFT]), 3),
+                                     "opening": round(float(qpos[t, LEFT]), 3), "force": round(float(eeft[t, 0]), 3)}
     return out
 
 
@@ -73,7 +79,19 @@ def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offloa
     stage = td["next", keys.STAGE].reshape(-1).numpy()
     action = td["next", keys.LAST_ACTION].reshape(len(stage), -1).numpy()  # the command executed at each step
     cube_z = td["next", "observation", "env_state"][:, 2].numpy()
-    return classify(stage, action, cube_z)
+    return classify(stage, action, cube_z, td["next", "observation", "qpos"].numpy(),
+                    td["next", "observation", "eeft"].numpy())
+
+
+def expert_episode(seed: int) -> dict:
+    """The scripted expert's demo of ``seed`` (stock servos), classified the same way."""
+    from sril_trl import keys
+    from sril_trl.envs import run_expert
+
+    demo, _ = run_expert("transfer_restore", seed)
+    stage = demo["next", keys.STAGE].reshape(-1).numpy()
+    return classify(stage, demo[keys.ACTION_KEY].numpy(), demo["next", "observation", "env_state"][:, 2].numpy(),
+                    demo["next", "observation", "qpos"].numpy(), demo["next", "observation", "eeft"].numpy())
 
 
 def main(argv=None) -> int:
@@ -82,7 +100,7 @@ def main(argv=None) -> int:
     from sril_trl.modules import load_policy
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", required=True, type=Path, help="a transfer_restore checkpoint")
+    p.add_argument("--run", type=Path, default=None, help="a transfer_restore checkpoint (none: the scripted expert)")
     p.add_argument("--variant", default="act_te", choices=["act_te", "sril"])
     p.add_argument("--gains", default=None, help="servos (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=20)
@@ -92,11 +110,14 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     task = "transfer_restore"
-    policy = load_policy(args.run, task=task).eval()
-    gains = parse_gains(args.gains) if args.gains else None
-    offload = with_calibration({}, args.run, task, gains or policy.gains) if args.variant == "sril" else {}
-    episodes = [{"seed": args.seed + i, **rollout(policy, task, args.variant, args.seed + i, gains, args.max_steps,
-                                                  offload)} for i in range(args.episodes)]
+    if args.run is None:
+        episodes = [{"seed": args.seed + i, **expert_episode(args.seed + i)} for i in range(args.episodes)]
+    else:
+        policy = load_policy(args.run, task=task).eval()
+        gains = parse_gains(args.gains) if args.gains else None
+        offload = with_calibration({}, args.run, task, gains or policy.gains) if args.variant == "sril" else {}
+        episodes = [{"seed": args.seed + i, **rollout(policy, task, args.variant, args.seed + i, gains,
+                                                      args.max_steps, offload)} for i in range(args.episodes)]
     counts = Counter(e["class"] for e in episodes)
     timing = {k: [e[k] for e in episodes if k in e] for k in ("touch_to_held", "close_to_open")}
     report = {"run": str(args.run), "variant": args.variant, "gains": args.gains, "episodes": episodes,
