@@ -11,8 +11,10 @@ from their partial files):
    :func:`~sril_trl.data.lerobot.export_lerobot`, ``extras=False``) without the object state;
 3. import that folder back (``sril import-lerobot``'s :func:`~sril_trl.data.lerobot.import_lerobot`): the data
    a LeRobot user would have (qvel derived, object state zero-filled);
-4. accelerate it with each of ``--methods`` (default ``idle+stride3``: pauses removed, then every third
-   remaining step; :func:`~sril_trl.data.accelerate.downsample_dataset`, no re-simulation);
+4. accelerate it with each of ``--methods`` (default: the recorded-data recipe for the ``--gains`` servos,
+   :func:`recorded_recipe`: ``idle+stride3`` on stiff servos, pauses removed, then every third remaining step;
+   ``idle+stride2`` on the stock servos, where stride 3 loses 16-29 points of success on transfer cube and
+   insertion and stride 2 keeps ACT's; :func:`~sril_trl.data.accelerate.downsample_dataset`, no re-simulation);
 5. train ACT (preset ``act``, pixels, the bench's small pixel config) on the imported raw demos and the same
    network on each accelerated set (one seed);
 6. evaluate ACT (TE) on the raw checkpoint and SRIL's executor (``sril``, COT calibrated on validation seeds
@@ -51,6 +53,17 @@ SMOKE = dict(demos=2, episodes=1, steps=2, batch_size=2, chunk_size=10, d_model=
              cots=(1.0, 0.9), max_steps=20, workers=1, train_jobs=1)
 
 
+def recorded_recipe(gains: str) -> str:
+    """The acceleration of recorded demos for a policy run on the servos ``gains`` (measured in docs/results_fast.md,
+    "Recorded demonstrations"): every 2nd target on the stock servos, every 3rd on stiffer ones; pauses first.
+
+    Examples:
+        >>> recorded_recipe("stock"), recorded_recipe("high"), recorded_recipe("arm=2,gripper=1")
+        ('idle+stride2', 'idle+stride3', 'idle+stride3')
+    """
+    return "idle+stride2" if parse_gains(gains).is_stock else "idle+stride3"
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="transfer_cube")
@@ -61,7 +74,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--slowdown", type=float, default=1.5)
     p.add_argument("--record-gains", default="stock", help="servos the human-style demos are recorded on")
     p.add_argument("--gains", default="high", help="servos every row is evaluated on")
-    p.add_argument("--methods", default="idle+stride3", help="comma-separated accelerations (make_accelerator)")
+    p.add_argument("--methods", default=None,
+                   help="comma-separated accelerations (make_accelerator; default: the recorded-data recipe for --gains)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--calibrate-episodes", type=int, default=20)
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default 1.25x the longest demo)")
@@ -79,7 +93,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.smoke:
         cfg.update(SMOKE)
     args.cfg = cfg
-    args.methods = [m for m in args.methods.split(",") if m]
+    args.methods = [m for m in (args.methods or recorded_recipe(args.gains)).split(",") if m]
     args.out = args.out or args.work / "results"
     return args
 

@@ -113,3 +113,11 @@ def test_table(flow_data):
     assert rows[1]["vs_act_raw"] == 0.25 and rows[1]["vs_human"] == 0.2
     table = flow.markdown(rows)
     assert "| SRIL | 88.0% | 77-94% | 100 | 2.00s | 20 | 0.25x | 0.20x |" in table
+
+
+def test_the_flow_defaults_to_the_recorded_data_recipe_of_its_servos():
+    flow = _flow()
+    assert flow.parse_args(["--gains", "stock"]).methods == ["idle+stride2"]
+    assert flow.parse_args([]).methods == ["idle+stride3"]  # the default servos: high
+    assert flow.parse_args(["--gains", "stock", "--methods", "idle+stride3,stride4"]).methods == ["idle+stride3",
+                                                                                                 "stride4"]
