@@ -19,6 +19,7 @@ left command's closing to the right command's opening (the expert: ~5 steps apar
 
     python benchmarks/handover_probe.py --run runs/bench/recorded_new/runs/transfer_restore/act_stride3_stock_s0 \\
         --gains firm --episodes 20 --json /tmp/handover_s0.json
+    python benchmarks/handover_probe.py --table /tmp/handover_*.json     # the reports side by side
 """
 from __future__ import annotations
 
@@ -94,6 +95,30 @@ def expert_episode(seed: int) -> dict:
                     demo["next", "observation", "qpos"].numpy(), demo["next", "observation", "eeft"].numpy())
 
 
+CLASSES = ("restored", "held by the left, not restored", "cube dropped", "left misses", "right never opens",
+           "left never closes", "lifted, left never touches", "no touch")
+
+
+def table(reports: list[dict]) -> str:
+    """One row per probe report: the classes' counts and, for dropped and held cubes, the left gripper's
+    median opening when the right opened."""
+    head = ["checkpoint", "servos", "episodes", *CLASSES, "left opening at the right's opening: dropped / held"]
+    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    for r in reports:
+        eps = r["episodes"]
+
+        def opening(classes):
+            values = [e["left_at_right_open"]["opening"] for e in eps
+                      if e["class"] in classes and "left_at_right_open" in e]
+            return f"{np.median(values):.2f}" if values else "-"
+
+        counts = [str(r["classes"].get(c, 0)) for c in CLASSES]
+        held = opening(("restored", "held by the left, not restored"))
+        lines.append(f"| {Path(r['run']).name if r['run'] != 'None' else 'scripted expert'} | {r['gains'] or '-'} | "
+                     f"{len(eps)} | " + " | ".join(counts) + f" | {opening(('cube dropped',))} / {held} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     from sril_trl.envs.control import parse_gains
     from sril_trl.evaluation.calibrate import with_calibration
@@ -107,7 +132,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=200_000, help="first seed (validation seeds by default)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--table", nargs="+", type=Path, default=None, metavar="JSON",
+                   help="print the markdown table of these probe reports and exit")
     args = p.parse_args(argv)
+    if args.table:
+        sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
+        return 0
     torch.set_num_threads(1)
     task = "transfer_restore"
     if args.run is None:

@@ -264,9 +264,10 @@ def test_choose_takes_the_fewest_calls_within_tolerance():
 
 def test_calibrate_writes_a_choice_that_eval_reads_back(tmp_path):
     policy = make_policy("act", chunk_size=5, d_model=16, nheads=2, enc_layers=1).eval()
-    result = calibrate(policy, "transfer_cube", run=tmp_path, cots=[0.5], episodes=1)
+    result = calibrate(policy, "transfer_cube", run=tmp_path, cots=[0.5], episodes=1, max_steps=20)
     saved = json.loads((tmp_path / "calibration.json").read_text())
     assert [s["cot"] for s in saved["sweep"]] == [1.0, 0.5] and saved["seeds"] == [200_000, 200_000]
+    assert saved["max_steps"] == 20  # the limit its episodes ran under
     assert result["cot"] in (1.0, 0.5)
     assert load_calibration(tmp_path, "transfer_cube") == {"cot": result["cot"], "mcod": 10}
     assert load_calibration(tmp_path, "transfer_cube", gains="high") is None

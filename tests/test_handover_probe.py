@@ -33,3 +33,13 @@ def test_classes():
     held = probe.classify(*trace([0, 1, 1, 2, 2, 2, 3, 3, 3, 3, 3, 3], left_close_at=4, right_open_at=5))
     assert held["class"] == "held by the left, not restored" and held["touch_to_held"] == 3
     assert probe.classify(*trace([0, 1, 2, 2, 3, 3, 0, 0, 4, 4, 4, 4], left_close_at=3))["class"] == "restored"
+
+
+def test_table_counts_and_openings():
+    episodes = [{"class": "cube dropped", "left_at_right_open": {"opening": 0.2}},
+                {"class": "cube dropped", "left_at_right_open": {"opening": 0.3}},
+                {"class": "restored", "left_at_right_open": {"opening": 0.6}}]
+    report = {"run": "runs/x/act_s0", "gains": "firm", "episodes": episodes,
+              "classes": {"cube dropped": 2, "restored": 1}}
+    row = probe.table([report]).splitlines()[2]
+    assert row == "| act_s0 | firm | 3 | 1 | 0 | 2 | 0 | 0 | 0 | 0 | 0 | 0.25 / 0.60 |"

@@ -20,6 +20,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=VALIDATION_SEED, help="first validation seed (default %(default)s)")
     p.add_argument("--tolerance", type=float, default=0.02,
                    help="allowed success drop against act_te (default %(default)s = 2 points)")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="episode step limit (default: the task's)")
     add_gains_argument(p, default=None, help_text="servos (default: the checkpoint's)")
     p.set_defaults(func=run)
 
@@ -30,7 +31,8 @@ def run(args) -> int:
 
     policy = load_policy(args.run, task=args.task)
     result = calibrate(policy, args.task, run=args.run, cots=args.cots, mcods=args.mcods, episodes=args.episodes,
-                       seed=args.seed, tolerance=args.tolerance, gains=args.gains, progress=True)
+                       seed=args.seed, tolerance=args.tolerance, gains=args.gains, progress=True,
+                       max_steps=args.max_steps)
     ref = result["reference_act_te"]
     print(f"{args.run}: cot {result['cot']}, mcod {result['mcod']} -> success "
           f"{100 * result['chosen']['success_rate']:.0f}% at {result['chosen']['policy_calls_mean']:.1f} calls per "

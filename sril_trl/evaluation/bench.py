@@ -239,7 +239,7 @@ def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> Non
 
     if load_calibration(run, task, gains) is None:
         calibrate(load_policy(run, task=task), task, run=run, cots=cfg.calibrate_cots,
-                  episodes=cfg.calibrate_episodes, gains=gains, workers=cfg.workers)
+                  episodes=cfg.calibrate_episodes, gains=gains, workers=cfg.workers, max_steps=cfg.max_steps)
 
 
 def _parse_gains(values) -> list[ServoGains]:

@@ -66,18 +66,20 @@ def calibrate(
     gains=None,
     progress: bool = False,
     workers: int = 1,
+    max_steps: int | None = None,
 ) -> dict:
     """Sweep (COT, MCOD) on validation episodes; returns (and, with ``run``, writes) the calibration.
 
     ``policy_calls_mean`` is averaged over all episodes here (not only successful ones), so a setting
     cannot look cheap by failing early. ``workers``: local processes per evaluation (``evaluate(..., workers)``).
+    ``max_steps``: the episodes' step limit (default: the task's), recorded in the calibration.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if 1.0 not in [float(c) for c in cots]:
         cots = (1.0, *cots)  # never offloads: always admissible
     gains = policy_gains(policy, gains)
-    common = dict(episodes=episodes, seed=seed, gains=gains, progress=progress, workers=workers)
+    common = dict(episodes=episodes, seed=seed, gains=gains, progress=progress, workers=workers, max_steps=max_steps)
     start = time.perf_counter()
     ref = evaluate(policy, task, "act_te", **common)
     reference = {"success_rate": ref["summary"]["success_rate"], "policy_calls_mean": _calls(ref)}
@@ -100,6 +102,7 @@ def calibrate(
         "sweep": sweep,
         "episodes": episodes,
         "seeds": [seed, seed + episodes - 1],
+        "max_steps": ref.get("max_steps"),
         "tolerance": tolerance,
         "wall_s": time.perf_counter() - start,
     }
