@@ -17,16 +17,17 @@ from sril_trl.cli.common import add_gains_argument, comma_list, positive_int
 from sril_trl.cli.config_args import add_config_arguments, config_kwargs
 from sril_trl.errors import UserError
 from sril_trl.modules import CHECKPOINT_NAME
-from sril_trl.modules.config import PRESETS, ACTConfig, DiffusionConfig, PolicyConfig
+from sril_trl.modules.config import PRESETS, ACTConfig, DiffusionConfig, SRILConfig
 
 logger = logging.getLogger(__name__)
 
 #: the policy configs whose fields are ``sril train``'s policy flags (every preset's settings)
-POLICY_CONFIGS = (PolicyConfig, ACTConfig, DiffusionConfig)
+POLICY_CONFIGS = (SRILConfig, ACTConfig, DiffusionConfig)
 #: the policy fields with a flag: ``obs``, ``chunk_size`` and ``d_model`` go to the TrainConfig fields of those
 #: names, the others into ``TrainConfig.policy`` when given
 POLICY_FLAGS = ("obs", "chunk_size", "d_model", "nheads", "enc_layers", "dec_layers", "ff_dim", "dropout", "backbone",
-                "cameras", "image_size", "kl_weight", "pretrained_backbone", "sampler", "inference_steps")
+                "cameras", "image_size", "kl_weight", "pretrained_backbone", "sampler", "inference_steps",
+                "hidden_inputs", "loss")
 #: the policy fields set by TrainConfig fields of their own
 _TRAIN_POLICY_FIELDS = ("obs", "chunk_size", "d_model")
 #: CLI dest -> TrainConfig field

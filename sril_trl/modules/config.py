@@ -243,8 +243,8 @@ class PolicyConfig:
         ``pretrained_backbone`` is left out (its weights are in the state dict).
 
         Examples:
-            >>> list(SRILConfig().checkpoint_dict())[-4:], SRILConfig().checkpoint_dict()["kl_weight"]
-            (['latent_dim', 'kl_weight', 'env_state_dim', 'task'], 10.0)
+            >>> list(SRILConfig().checkpoint_dict())[-6:], SRILConfig().checkpoint_dict()["kl_weight"]
+            (['latent_dim', 'kl_weight', 'env_state_dim', 'task', 'hidden_inputs', 'loss'], 10.0)
         """
         cfg = self.resolved()
         out = {"preset": self.preset}
@@ -300,10 +300,45 @@ def policy_config(preset: str = "sril", **settings) -> PolicyConfig:
     return config_class(preset).build(settings, caller="policy_config()")
 
 
+#: the inputs of the ``sril`` network that ``SRILConfig.hidden_inputs`` can hide
+HIDEABLE_INPUTS = ("qvel", "eeft", "last_action")
+#: the chunk losses of the ``sril`` preset
+SRIL_LOSSES = ("mse", "l1")
+
+
 @register_policy_config("sril")
 @dataclass(frozen=True, kw_only=True)
 class SRILConfig(PolicyConfig):
-    """The ``sril`` preset (pattern-augmented: 28-dim chunks of positions and velocities, masked MSE)."""
+    """The ``sril`` preset (pattern-augmented: 28-dim chunks of positions and velocities, masked MSE).
+
+    ``hidden_inputs`` and ``loss`` change one factor of it at a time (the paper's network against ACT's):
+    a hidden input is zeroed after normalization, so the network sees a constant where it was; ``loss="l1"``
+    is ACT's std-scaled L1 in place of the paper's MSE (eq. 12).
+
+    Examples:
+        >>> SRILConfig(hidden_inputs=["last_action"], loss="l1").hidden_inputs
+        ('last_action',)
+        >>> SRILConfig(hidden_inputs=("qpos",))
+        Traceback (most recent call last):
+        ...
+        ValueError: hidden_inputs: 'qpos' is not an input the sril network can hide; expected some of ('qvel', 'eeft', 'last_action')
+    """
+
+    hidden_inputs: tuple[str, ...] = setting((), "sril preset: inputs the network does not see (zeroed after "
+                                             "normalization), some of qvel, eeft, last_action", default_text="none",
+                                             metavar="INPUT")
+    loss: str = setting("mse", "sril preset: chunk loss, mse (the paper's eq. 12) or l1 (ACT's)", choices=SRIL_LOSSES)
+
+    def _check_preset(self) -> None:
+        hidden = tuple(self.hidden_inputs)
+        for name in hidden:
+            if name not in HIDEABLE_INPUTS:
+                raise ValueError(f"hidden_inputs: {name!r} is not an input the sril network can hide; expected some "
+                                 f"of {HIDEABLE_INPUTS}")
+        if len(set(hidden)) != len(hidden):
+            raise ValueError(f"hidden_inputs must be distinct, got {list(hidden)}")
+        self._set("hidden_inputs", hidden)
+        _check_choice("loss", self.loss, SRIL_LOSSES)
 
 
 @register_policy_config("act")

@@ -2,7 +2,8 @@
 
 * ``sril``: torchrl's :class:`~torchrl.objectives.BCLoss` with a masked, std-scaled MSE (eq. 12):
   mean over the valid (non-padded) chunk steps and the C dims of ((pred - target) / sigma)^2,
-  sigma the training-set std (the MSE of the normalized actions), output ``"loss_bc"``.
+  sigma the training-set std (the MSE of the normalized actions), output ``"loss_bc"``; with
+  ``SRILConfig.loss="l1"`` the same with |pred - target| / sigma (ACT's reconstruction term).
 * ``act``: :class:`MaskedACTLoss`, ACT's L1 (std-scaled, masked the same way) + kl_weight * KL,
   outputs ``"loss_act"`` (total), ``"loss_reconstruction"``, ``"loss_kl"``. In eval mode the
   policy uses z = 0, so the reconstruction term is then the inference-time error and KL = 0.
@@ -108,7 +109,7 @@ def make_loss(policy) -> LossModule:
         with warnings.catch_warnings():
             # BCLoss lacks the target_actor_network_params annotation torchrl's LossModule checks for
             warnings.filterwarnings("ignore", message="The name target_actor_network_params")
-            loss = BCLoss(policy, loss_function=_ScaledError(policy, p=2))
+            loss = BCLoss(policy, loss_function=_ScaledError(policy, p=1 if policy.config.get("loss") == "l1" else 2))
         loss.set_keys(action=keys.ACTION_CHUNK_KEY, pad_mask=keys.ACTION_IS_PAD_KEY)
         return loss
     return MaskedACTLoss(policy, kl_weight=policy.config["kl_weight"])

@@ -106,9 +106,11 @@ class ChunkTransformer(nn.Module):
         env_state_dim: int,
         stats: TensorDictBase,
         pretrained_backbone: str | Path | None = None,
+        hidden_inputs: Sequence[str] = (),
     ) -> None:
         super().__init__()
         self.preset, self.obs = preset, obs
+        self.hidden_inputs = tuple(hidden_inputs)  # zeroed after normalization (SRILConfig.hidden_inputs)
         self.chunk_size, self.d_model = chunk_size, d_model
         self.cameras, self.image_size = tuple(cameras), tuple(image_size)
         self.latent_dim = latent_dim
@@ -210,6 +212,8 @@ class ChunkTransformer(nn.Module):
         for name, value in zip(self.input_names, inputs[:n_state]):
             self._check(name, value, batch)
             x[name] = self.norm[name](value.reshape(n, -1).float())
+            if name in self.hidden_inputs:
+                x[name] = torch.zeros_like(x[name])
         mu = log_var = None
         if self.preset != "act":
             tokens = [self.state_proj(torch.cat([x["qpos"], x["qvel"], x["eeft"]], -1)),

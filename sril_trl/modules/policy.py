@@ -255,7 +255,7 @@ def make_policy(preset: str | PolicyConfig = "sril", *, stats: TensorDictBase | 
     net_cls, policy_cls = ChunkTransformer, ChunkPolicy
     if preset in PRESET_REGISTRY:  # presets defined in other modules (diffusion), registered on import
         net_cls, policy_cls = PRESET_REGISTRY[preset]
-    net_kwargs = {k: v for k, v in config.items() if k not in ("preset", "obs", "kl_weight", "task")}
+    net_kwargs = {k: v for k, v in config.items() if k not in ("preset", "obs", "kl_weight", "task", "loss")}
     net_kwargs.update(cameras=tuple(cfg.cameras), image_size=tuple(cfg.image_size))
     net = net_cls(preset, cfg.obs, **net_kwargs, stats=stats, pretrained_backbone=cfg.pretrained_backbone)
     return policy_cls(net, config=config, stats=stats, task=cfg.task)

@@ -1,0 +1,79 @@
+"""The sril preset's one-factor settings: hidden inputs (zeroed after normalization) and the L1 chunk loss."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from sril_trl.modules import load_policy, make_loss, make_policy, total_loss
+from sril_trl.modules.checkpoint import policy_checkpoint, save_checkpoint
+
+
+def batch(seed=0, n=3, K=4):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    return TensorDict({"observation": {"qpos": r(n, 14), "qvel": r(n, 14), "eeft": r(n, 2), "env_state": r(n, 7),
+                                       "last_action": r(n, 14)},
+                       "vla_action": {"chunk": r(n, K, 28)}, "action_is_pad": torch.zeros(n, K, dtype=torch.bool)},
+                      batch_size=[n])
+
+
+def tiny(**kw):
+    torch.manual_seed(0)
+    return make_policy("sril", chunk_size=4, d_model=16, nheads=2, enc_layers=1, env_state_dim=7, **kw).eval()
+
+
+@pytest.mark.parametrize("hidden", [("last_action",), ("qvel", "eeft")])
+def test_a_hidden_input_does_not_change_the_chunk(hidden):
+    td, other = batch(0), batch(0)
+    for name in hidden:
+        other["observation", name] = torch.randn_like(other["observation", name]) * 5
+    seen, blind = tiny(), tiny(hidden_inputs=hidden)
+    key = ("vla_action", "chunk")
+    with torch.no_grad():
+        assert torch.equal(blind(td.clone())[key], blind(other.clone())[key])
+        assert not torch.allclose(seen(td.clone())[key], seen(other.clone())[key])
+
+
+def test_l1_loss_is_the_std_scaled_absolute_error():
+    td = batch(1)
+    for name, p in (("mse", 2), ("l1", 1)):
+        policy = tiny(loss=name)
+        loss = total_loss(make_loss(policy)(td.clone()))
+        with torch.no_grad():
+            pred = policy(td.clone())["vla_action", "chunk"]
+        expected = ((pred - td["vla_action", "chunk"]) / policy.module.chunk_std).abs().pow(p).mean()
+        assert loss.item() == pytest.approx(expected.item(), rel=1e-5), name
+
+
+def test_the_settings_survive_a_checkpoint(tmp_path):
+    policy = tiny(hidden_inputs=["last_action"], loss="l1")
+    save_checkpoint(policy_checkpoint(policy), tmp_path / "checkpoint.pt")
+    loaded = load_policy(tmp_path / "checkpoint.pt")
+    assert loaded.config["hidden_inputs"] == ("last_action",) and loaded.config["loss"] == "l1"
+    assert loaded.module.hidden_inputs == ("last_action",)
+    # a checkpoint from before the settings existed loads with the paper's network and loss
+    old = policy_checkpoint(tiny())
+    del old["config"]["hidden_inputs"], old["config"]["loss"]
+    save_checkpoint(old, tmp_path / "old.pt")
+    loaded = load_policy(tmp_path / "old.pt")
+    assert loaded.config["hidden_inputs"] == () and loaded.config["loss"] == "mse"
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"hidden_inputs": ("qpos",)}, "hidden_inputs: 'qpos' is not an input the sril network can hide; expected some "
+     "of ('qvel', 'eeft', 'last_action')"),
+    ({"hidden_inputs": ("qvel", "qvel")}, "hidden_inputs must be distinct, got ['qvel', 'qvel']"),
+    ({"loss": "huber"}, "loss must be one of ('mse', 'l1'), got 'huber'"),
+])
+def test_bad_settings(kwargs, message):
+    with pytest.raises(ValueError) as err:
+        tiny(**kwargs)
+    assert str(err.value) == message
+
+
+def test_the_train_flags():
+    from sril_trl.cli import build_parser
+    from sril_trl.cli.train import policy_arguments
+
+    args = build_parser().parse_args(["train", "--data", "d", "--out", "o", "--hidden-inputs", "last_action",
+                                      "qvel", "--loss", "l1"])
+    assert policy_arguments(args) == {"hidden_inputs": ["last_action", "qvel"], "loss": "l1"}
