@@ -48,7 +48,7 @@ def test_policy_config_has_the_checkpoint_keys_and_values():
     for preset in ("sril", "act"):
         config = make_policy(preset, **TINY).config
         # the sril preset's one-factor settings follow the keys checkpoints have always had
-        assert list(config) == CHECKPOINT_KEYS + (["hidden_inputs", "loss"] if preset == "sril" else [])
+        assert list(config) == CHECKPOINT_KEYS + (["hidden_inputs", "loss", "cvae"] if preset == "sril" else [])
         assert (config["latent_dim"], config["kl_weight"], config["ff_dim"], config["backbone_norm"]) == (32, 10.0, 64,
                                                                                                           "batch")
     config = make_policy("diffusion", **TINY).config

@@ -27,7 +27,7 @@ POLICY_CONFIGS = (SRILConfig, ACTConfig, DiffusionConfig)
 #: names, the others into ``TrainConfig.policy`` when given
 POLICY_FLAGS = ("obs", "chunk_size", "d_model", "nheads", "enc_layers", "dec_layers", "ff_dim", "dropout", "backbone",
                 "cameras", "image_size", "kl_weight", "pretrained_backbone", "sampler", "inference_steps",
-                "hidden_inputs", "loss")
+                "hidden_inputs", "loss", "cvae")
 #: the policy fields set by TrainConfig fields of their own
 _TRAIN_POLICY_FIELDS = ("obs", "chunk_size", "d_model")
 #: CLI dest -> TrainConfig field

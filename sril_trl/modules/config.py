@@ -243,8 +243,8 @@ class PolicyConfig:
         ``pretrained_backbone`` is left out (its weights are in the state dict).
 
         Examples:
-            >>> list(SRILConfig().checkpoint_dict())[-6:], SRILConfig().checkpoint_dict()["kl_weight"]
-            (['latent_dim', 'kl_weight', 'env_state_dim', 'task', 'hidden_inputs', 'loss'], 10.0)
+            >>> list(SRILConfig().checkpoint_dict())[-5:], SRILConfig().checkpoint_dict()["kl_weight"]
+            (['env_state_dim', 'task', 'hidden_inputs', 'loss', 'cvae'], 10.0)
         """
         cfg = self.resolved()
         out = {"preset": self.preset}
@@ -311,9 +311,11 @@ SRIL_LOSSES = ("mse", "l1")
 class SRILConfig(PolicyConfig):
     """The ``sril`` preset (pattern-augmented: 28-dim chunks of positions and velocities, masked MSE).
 
-    ``hidden_inputs`` and ``loss`` change one factor of it at a time (the paper's network against ACT's):
-    a hidden input is zeroed after normalization, so the network sees a constant where it was; ``loss="l1"``
-    is ACT's std-scaled L1 in place of the paper's MSE (eq. 12).
+    ``hidden_inputs``, ``loss`` and ``cvae`` change one factor of it at a time (the paper's network against
+    ACT's): a hidden input is zeroed after normalization, so the network sees a constant where it was;
+    ``loss="l1"`` is ACT's std-scaled L1 in place of the paper's MSE (eq. 12); ``cvae=True`` adds ACT's CVAE, a
+    latent token whose posterior an encoder over [CLS, qpos, target chunk] gives in training (z = 0 at
+    inference) and its KL term, with ACT's ``latent_dim`` (32) and ``kl_weight`` (10).
 
     Examples:
         >>> SRILConfig(hidden_inputs=["last_action"], loss="l1").hidden_inputs
@@ -328,6 +330,8 @@ class SRILConfig(PolicyConfig):
                                              "normalization), some of qvel, eeft, last_action", default_text="none",
                                              metavar="INPUT")
     loss: str = setting("mse", "sril preset: chunk loss, mse (the paper's eq. 12) or l1 (ACT's)", choices=SRIL_LOSSES)
+    cvae: bool = setting(False, "sril preset: add ACT's CVAE (a latent token, its posterior encoder in training, "
+                         "z = 0 at inference; KL weight 10)")
 
     def _check_preset(self) -> None:
         hidden = tuple(self.hidden_inputs)
@@ -339,6 +343,8 @@ class SRILConfig(PolicyConfig):
             raise ValueError(f"hidden_inputs must be distinct, got {list(hidden)}")
         self._set("hidden_inputs", hidden)
         _check_choice("loss", self.loss, SRIL_LOSSES)
+        if not isinstance(self.cvae, bool):
+            raise ValueError(f"cvae must be True or False, got {self.cvae!r}")
 
 
 @register_policy_config("act")

@@ -3,7 +3,8 @@
 * ``sril``: torchrl's :class:`~torchrl.objectives.BCLoss` with a masked, std-scaled MSE (eq. 12):
   mean over the valid (non-padded) chunk steps and the C dims of ((pred - target) / sigma)^2,
   sigma the training-set std (the MSE of the normalized actions), output ``"loss_bc"``; with
-  ``SRILConfig.loss="l1"`` the same with |pred - target| / sigma (ACT's reconstruction term).
+  ``SRILConfig.loss="l1"`` the same with |pred - target| / sigma (ACT's reconstruction term); with
+  ``SRILConfig.cvae`` :class:`MaskedACTLoss` with that error and ACT's KL term (outputs as ``act``'s).
 * ``act``: :class:`MaskedACTLoss`, ACT's L1 (std-scaled, masked the same way) + kl_weight * KL,
   outputs ``"loss_act"`` (total), ``"loss_reconstruction"``, ``"loss_kl"``. In eval mode the
   policy uses z = 0, so the reconstruction term is then the inference-time error and KL = 0.
@@ -58,6 +59,7 @@ class MaskedACTLoss(ACTLoss):
 
     ACTLoss averages its L1 over every chunk step, padded ones included, and passes the actor only
     ``"observation"`` and ``"action_chunk"``; this keeps its keys, KL term and outputs and fixes both.
+    ``p=2`` makes the reconstruction term the std-scaled MSE (the ``sril`` preset with ``cvae``).
     """
 
     @dataclass
@@ -67,9 +69,9 @@ class MaskedACTLoss(ACTLoss):
 
     default_keys = _AcceptedKeys()
 
-    def __init__(self, actor_network, *, kl_weight: float = field_default(ACTConfig, "kl_weight")) -> None:
+    def __init__(self, actor_network, *, kl_weight: float = field_default(ACTConfig, "kl_weight"), p: int = 1) -> None:
         super().__init__(actor_network, kl_weight=kl_weight, reduction="mean")
-        self._error = _ScaledError(actor_network, p=1)
+        self._error = _ScaledError(actor_network, p=p)
 
     @property
     def in_keys(self):
@@ -105,6 +107,8 @@ def make_loss(policy) -> LossModule:
         from sril_trl.modules.diffusion import MaskedDiffusionLoss
 
         return MaskedDiffusionLoss(policy)
+    if policy.preset == "sril" and policy.config.get("cvae"):
+        return MaskedACTLoss(policy, kl_weight=policy.config["kl_weight"], p=1 if policy.config.get("loss") == "l1" else 2)
     if policy.preset == "sril":
         with warnings.catch_warnings():
             # BCLoss lacks the target_actor_network_params annotation torchrl's LossModule checks for

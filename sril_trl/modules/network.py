@@ -1,7 +1,7 @@
 """The network of the chunking policies: :class:`ChunkTransformer` (observation tensors in, physical chunk out).
 
 Tokens: ``sril`` (and ``diffusion``'s encoder) one MLP token of the state concat(qpos, qvel, eeft) (30), one of the
-previous action ``last_action``; ``act`` the CVAE latent z and qpos (in training a CVAE encoder over [CLS, qpos,
+previous action ``last_action`` (after a CVAE latent token with ``SRILConfig.cvae``); ``act`` the CVAE latent z and qpos (in training a CVAE encoder over [CLS, qpos,
 action chunk] gives mu/log_var); then the image tokens (``obs="pixels"``, a ResNet per camera with a 2D sine
 embedding) or one ``env_state`` token (``obs="state"``). A transformer encoder, and a decoder with K learned
 queries (one pass per chunk). Inputs and outputs are standardized with the training stats (buffers).
@@ -79,8 +79,9 @@ class ChunkTransformer(nn.Module):
 
     ``forward(*inputs, target=None, is_pad=None)`` takes the inputs in :attr:`input_names` order
     (then one uint8 image per camera in pixel mode), each with the same leading batch dims, and
-    returns ``(chunk [*B, K, C], mu, log_var)``; mu/log_var are ``None`` unless the ``act`` preset
-    is in training mode with a ``target`` chunk (physical units, for its CVAE encoder).
+    returns ``(chunk [*B, K, C], mu, log_var)``; mu/log_var are ``None`` unless a network with the CVAE
+    (the ``act`` preset, or ``sril`` with ``cvae``) is in training mode with a ``target`` chunk (physical
+    units, for its CVAE encoder).
     """
 
     #: extra ``nn.TransformerDecoderLayer`` arguments (ACT's post-norm ReLU layer here; subclasses may differ)
@@ -107,6 +108,7 @@ class ChunkTransformer(nn.Module):
         stats: TensorDictBase,
         pretrained_backbone: str | Path | None = None,
         hidden_inputs: Sequence[str] = (),
+        cvae: bool = False,
     ) -> None:
         super().__init__()
         self.preset, self.obs = preset, obs
@@ -114,6 +116,9 @@ class ChunkTransformer(nn.Module):
         self.chunk_size, self.d_model = chunk_size, d_model
         self.cameras, self.image_size = tuple(cameras), tuple(image_size)
         self.latent_dim = latent_dim
+        #: ACT's CVAE (always for ``act``; ``SRILConfig.cvae`` for ``sril``): a latent token z, its posterior
+        #: q(z | qpos, chunk) in training
+        self.cvae = preset == "act" or bool(cvae)
         self.input_names = _input_names(preset, obs)
         self.dims = dict(_DIMS, env_state=env_state_dim)
         self.chunk_dim = 2 * keys.ACTION_DIM if preset == "sril" else keys.ACTION_DIM
@@ -130,14 +135,20 @@ class ChunkTransformer(nn.Module):
             self.state_proj = nn.Sequential(nn.Linear(30, d_model), nn.ReLU(), nn.Linear(d_model, d_model))
             self.last_action_proj = nn.Linear(keys.ACTION_DIM, d_model)
             n_tokens = 2
+            if self.cvae:
+                self.latent_out_proj = nn.Linear(latent_dim, d_model)
+                n_tokens += 1
         else:
             self.latent_out_proj = nn.Linear(latent_dim, d_model)
             self.qpos_proj = nn.Linear(keys.ACTION_DIM, d_model)
             n_tokens = 2
+        # (the modules are created in this order so that an act policy's parameters, and with them its seeded
+        # initial weights and a checkpoint's optimizer state, keep the order they always had)
+        if self.cvae:
             # CVAE encoder over [CLS, qpos, a_0 .. a_{K-1}] (training only)
             self.cls_embed = nn.Embedding(1, d_model)
             self.cvae_qpos_proj = nn.Linear(keys.ACTION_DIM, d_model)
-            self.cvae_action_proj = nn.Linear(keys.ACTION_DIM, d_model)
+            self.cvae_action_proj = nn.Linear(self.chunk_dim, d_model)
             self.cvae_encoder = _encoder(d_model, nheads, ff_dim, dropout, enc_layers)
             self.register_buffer("cvae_pos", _sinusoid_1d(chunk_size + 2, d_model), persistent=False)
             self.latent_proj = nn.Linear(d_model, 2 * latent_dim)
@@ -215,17 +226,20 @@ class ChunkTransformer(nn.Module):
             if name in self.hidden_inputs:
                 x[name] = torch.zeros_like(x[name])
         mu = log_var = None
-        if self.preset != "act":
-            tokens = [self.state_proj(torch.cat([x["qpos"], x["qvel"], x["eeft"]], -1)),
-                      self.last_action_proj(x["last_action"])]
-        else:
+        tokens = []
+        if self.cvae:  # the latent token first (ACT's order)
             if self.training and target is not None:
                 z, mu, log_var = self._cvae(x["qpos"], target, is_pad, n)
             elif latent is not None:
                 z = latent.reshape(n, self.latent_dim).to(x["qpos"])
             else:
                 z = x["qpos"].new_zeros(n, self.latent_dim)
-            tokens = [self.latent_out_proj(z), self.qpos_proj(x["qpos"])]
+            tokens.append(self.latent_out_proj(z))
+        if self.preset != "act":
+            tokens += [self.state_proj(torch.cat([x["qpos"], x["qvel"], x["eeft"]], -1)),
+                       self.last_action_proj(x["last_action"])]
+        else:
+            tokens.append(self.qpos_proj(x["qpos"]))
         if self.obs == "state":
             tokens.append(self.env_state_proj(x["env_state"]))
         src = torch.stack(tokens, 1) + self.token_pos.weight

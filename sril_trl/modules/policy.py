@@ -66,9 +66,9 @@ class ChunkPolicy(TensorDictModule):
     ``make_policy(**config, stats=...)`` rebuilds it), ``policy_config`` (the same as a typed
     :class:`~sril_trl.modules.config.PolicyConfig`) and ``stats``.
 
-    The ``act`` preset, in training mode, also reads the target chunk at ``("vla_action", "chunk")``
-    and the ``"action_is_pad"`` mask (for its CVAE encoder) and writes ``"mu"`` and ``"log_var"``;
-    in eval mode it only reads :attr:`in_keys` (z = 0).
+    The ``act`` preset (and ``sril`` with ``cvae``), in training mode, also reads the target chunk at
+    ``("vla_action", "chunk")`` and the ``"action_is_pad"`` mask (for its CVAE encoder) and writes ``"mu"`` and
+    ``"log_var"``; in eval mode it only reads :attr:`in_keys` (z = 0).
     """
 
     def __init__(self, net: ChunkTransformer, *, config: dict, stats: TensorDictBase,
@@ -144,7 +144,7 @@ class ChunkPolicy(TensorDictModule):
     def forward(self, tensordict: TensorDictBase, *args, tensordict_out=None, **kwargs) -> TensorDictBase:
         inputs = self.inputs(tensordict)
         target = is_pad = None
-        if self.preset == "act" and self.training:
+        if self.module.cvae and self.training:
             target = tensordict.get(keys.ACTION_CHUNK_KEY, None)
             is_pad = tensordict.get(keys.ACTION_IS_PAD_KEY, None)
         chunk, mu, log_var = self.module(*inputs, target=target, is_pad=is_pad)
