@@ -119,5 +119,5 @@ def test_bad_parameters(kwargs, message):
 
 def test_bad_names():
     for name in ("phase0-4", "phase2", "phase2-"):
-        with pytest.raises(ValueError, match=rf"^unknown demo acceleration '{name}'; expected 'spam', 'strideN'"):
+        with pytest.raises(ValueError, match=rf"^unknown demo acceleration '{name}'; expected 'spam', 'spamP'"):
             make_accelerator(name)

@@ -360,3 +360,43 @@ def test_cli_downsample(tmp_path):
         args.func(parser.parse_args(["downsample", "--data", str(tmp_path / "a"), "--out", str(tmp_path / "a")]))
     with pytest.raises(SystemExit):
         parser.parse_args(["downsample", "--data", "a", "--out", "b", "--weights", "1,x"])
+
+
+@pytest.mark.parametrize("mode", ["dataset", "episode"])
+@pytest.mark.parametrize("target", [0.5, 1 / 3, 0.25])
+def test_kept_fraction_solves_fm(mode, target):
+    data = synthetic_dataset([300, 260, 320], seed=3)
+    spam = SPAMDownsample(kept_fraction=target, mode=mode).fit(data)
+    kept = spam.summary(data)["kept_ratio"]
+    assert abs(kept - target) < 0.01
+    # the solved fm is an ordinary SPAM setting: the same fm without kept_fraction keeps the same steps
+    plain = SPAMDownsample(fm=spam.fm, mode=mode).fit(data)
+    assert plain.summary(data)["kept"] == spam.summary(data)["kept"]
+    ref = spam.profile(data[data["episode"] == 0]) if mode == "episode" else spam.profile()
+    assert ref["stride"].tolist() == (np.floor(spam.fd / spam.fm * ref["L"].numpy()).astype(int) + 1).tolist()
+    assert spam.params()["kept_fraction"] == target and spam.params()["fm"] == spam.fm
+    # a smaller fraction needs a lower fm (longer strides)
+    assert SPAMDownsample(kept_fraction=target / 2, mode=mode).fit(data).fm < spam.fm
+
+
+def test_kept_fraction_errors():
+    with pytest.raises(ValueError) as err:
+        SPAMDownsample(kept_fraction=1.0)
+    assert str(err.value) == "kept_fraction must be in (0, 1), got 1.0"
+    ep = synthetic_episode(30)
+    ep["action_qvel"] = torch.full_like(ep["action_qvel"], 0.3)
+    ep["observation", "eeft"] = torch.ones(30, 2)
+    with pytest.raises(ValueError) as err:  # constant signals: L = 0, every fm keeps every step
+        SPAMDownsample(kept_fraction=0.33).fit(ep)
+    assert str(err.value) == ("SPAM cannot keep 33% of these demonstrations: over every fm its intention profile "
+                              "keeps 100%..100% of the steps")
+
+
+def test_spam_p_method_name():
+    from sril_trl.data.accelerate import make_accelerator
+
+    spam = make_accelerator("spam33", spam={"cutoff_hz": 3.0})
+    assert (spam.kept_fraction, spam.cutoff_hz, spam.method) == (0.33, 3.0, "spam")
+    for name in ("spam0", "spam100"):
+        with pytest.raises(ValueError, match=rf"^unknown demo acceleration '{name}'"):
+            make_accelerator(name)

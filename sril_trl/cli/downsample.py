@@ -80,7 +80,8 @@ def register(subparsers) -> None:
     parser.add_argument("--data", required=True, type=Path, help="source dataset directory")
     parser.add_argument("--out", required=True, type=Path, help="output dataset directory")
     parser.add_argument("--method", default="spam",
-                        help="spam, strideN (e.g. stride3), phaseP-C (stride P in precise phases, C in casual ones, e.g. "
+                        help="spam, spamP (SPAM with f_m solved to keep ~P%% of the steps, e.g. spam33), strideN "
+                        "(e.g. stride3), phaseP-C (stride P in precise phases, C in casual ones, e.g. "
                         "phase2-4), entropy, idle (pause removal) or stages joined by + "
                         "(idle+stride3: pauses removed, then every 3rd remaining step) (default: %(default)s)")
     parser.add_argument("--proxy", default=None, help="entropy: ACT run dir trained on the raw demos")

@@ -1,7 +1,7 @@
 """Accelerated demo datasets: one of the acceleration transforms applied to a dataset on disk.
 
 Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
-``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
+``"spamP"`` (SPAM with its ``fm`` solved so that it keeps ~P% of the steps, e.g. ``"spam33"``), ``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
 casual ones, labelled by SPAM's intention, :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase``
 parameters; e.g. ``"phase2-4"``), ``"entropy"`` (entropy-guided, in the manner of
 DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos), ``"idle"`` (pause removal,
@@ -23,7 +23,7 @@ Examples:
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ __all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "ACCEL
 
 logger = logging.getLogger(__name__)
 
-ACCELERATION_METHODS = ("spam", "strideN", "phaseP-C", "entropy", "idle", "idle+strideN")
+ACCELERATION_METHODS = ("spam", "spamP", "strideN", "phaseP-C", "entropy", "idle", "idle+strideN")
 
 
 def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
@@ -82,6 +82,9 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
         return IdleRemoval(**(idle or {}))
     if method == "spam":
         return SPAMDownsample(**(spam or {}))
+    match = re.fullmatch(r"spam(\d+)", method)
+    if match and 1 <= int(match.group(1)) <= 99:  # SPAM at a chosen compression: spam33 keeps ~33% of the steps
+        return SPAMDownsample(**{**(spam or {}), "kept_fraction": int(match.group(1)) / 100})
     match = re.fullmatch(r"stride(\d+)", method)
     if match and int(match.group(1)) >= 1:
         return StrideDownsample(int(match.group(1)))
@@ -97,8 +100,8 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
 
 
-_EXPECTED = ("expected 'spam', 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by "
-             "'+' (e.g. 'idle+stride3')")
+_EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), "
+             "'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
 
 
 def downsample_dataset(

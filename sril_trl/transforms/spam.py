@@ -85,6 +85,10 @@ class SPAMDownsample(EpisodeDownsample):
             (contiguous) episodes by this key.
         action_key: executed joint targets, used to recompute ``last_action`` and the velocity.
         last_action_key: the observation of the previous command, recomputed on kept steps.
+        kept_fraction: SPAM at a chosen compression: :meth:`fit` then picks ``fm`` (the ``fm`` given is only
+            its starting value) so that the fitted demonstrations keep this fraction of their steps, in
+            ``(0, 1)`` (the closest fraction eq. 6 reaches; ``sril downsample --method spam33`` keeps ~33%).
+            The importance profile is the paper's; only the scale ``M = fd / fm`` of eq. 7 is solved for.
 
     The downsampled layout is that of every :class:`~sril_trl.transforms.downsample.EpisodeDownsample`.
 
@@ -108,6 +112,9 @@ class SPAMDownsample(EpisodeDownsample):
         (True, False)
         >>> spam.summary(data)["kept"] == ds.shape[0]
         True
+        >>> third = SPAMDownsample(kept_fraction=1 / 3).fit(data)
+        >>> round(third.summary(data)["kept_ratio"], 2), third.fm < 10.0
+        (0.33, True)
     """
 
     method = "spam"
@@ -126,6 +133,7 @@ class SPAMDownsample(EpisodeDownsample):
         *,
         action_key: NestedKey = keys.ACTION_KEY,
         last_action_key: NestedKey = keys.LAST_ACTION,
+        kept_fraction: float | None = None,
     ) -> None:
         super().__init__(fd, episode_key=episode_key, action_key=action_key, velocity_key=velocity_key,
                          last_action_key=last_action_key)
@@ -140,6 +148,11 @@ class SPAMDownsample(EpisodeDownsample):
             raise ValueError(f"order must be an integer >= 1, got {order!r}")
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        if kept_fraction is not None:
+            kept_fraction = float(kept_fraction)
+            if not 0 < kept_fraction < 1:
+                raise ValueError(f"kept_fraction must be in (0, 1), got {kept_fraction}")
+        self.kept_fraction = kept_fraction
         self.fm, self.cutoff_hz, self.order, self.mode = fm, cutoff_hz, int(order), mode
         self.weights = None if weights is None else self._check_weights(weights)
         self.torque_key = torque_key
@@ -166,6 +179,7 @@ class SPAMDownsample(EpisodeDownsample):
             "order": self.order,
             "weights": None if self.weights is None else self.weights.tolist(),
             "mode": self.mode,
+            **({} if self.kept_fraction is None else {"kept_fraction": self.kept_fraction}),
             "velocity_key": _key_json(self.velocity_key),
             "torque_key": _key_json(self.torque_key),
             "episode_key": _key_json(self.episode_key),
@@ -174,9 +188,10 @@ class SPAMDownsample(EpisodeDownsample):
     def __repr__(self) -> str:
         p = self.params()
         w = "None" if p["weights"] is None else f"[{len(p['weights'])}]"
+        kept = "" if self.kept_fraction is None else f", kept_fraction={self.kept_fraction}"
         return (
             f"{type(self).__name__}(fd={self.fd}, fm={self.fm}, cutoff_hz={self.cutoff_hz}, "
-            f"order={self.order}, weights={w}, mode={self.mode!r}, fitted={self.fitted})"
+            f"order={self.order}, weights={w}, mode={self.mode!r}{kept}, fitted={self.fitted})"
         )
 
     @staticmethod
@@ -221,8 +236,40 @@ class SPAMDownsample(EpisodeDownsample):
         b, a = self._ba
         padlen = min(3 * max(len(a), len(b)), len(intention) - 1)
         low = np.clip(filtfilt(b, a, intention, padlen=padlen), 0.0, 1.0)
-        stride = np.floor(self.M * low).astype(np.int64) + 1
-        return {"signal": signal, "I": intention, "L": low, "stride": stride}
+        return {"signal": signal, "I": intention, "L": low, "stride": self._stride(low)}
+
+    def _stride(self, low: np.ndarray, M: float | None = None) -> np.ndarray:
+        """Eq. 7: ``floor(M * L) + 1``."""
+        return np.floor((self.M if M is None else M) * low).astype(np.int64) + 1
+
+    def _solve_fm(self, lows: list[np.ndarray]) -> None:
+        """Set ``fm`` so that eq. 6 on the episodes' ``L`` profiles keeps :attr:`kept_fraction` of their steps
+        (bisection on ``log M``; the kept count falls as M grows, up to eq. 6's jumps, so the closest M seen
+        is taken)."""
+        total = sum(len(low) for low in lows)
+
+        def kept(M: float) -> float:
+            return sum(len(kept_indices_from_stride(self._stride(low, M))) for low in lows) / total
+
+        lo, hi = math.log(1.0 + 1e-9), math.log(self.fd / 1e-3)  # M from ~1 (fm ~ fd) to fd / 1 mHz
+        best = None
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            fraction = kept(math.exp(mid))
+            if best is None or abs(fraction - self.kept_fraction) < abs(best[1] - self.kept_fraction):
+                best = (math.exp(mid), fraction)
+            if fraction > self.kept_fraction:
+                lo = mid
+            else:
+                hi = mid
+        reach = (kept(math.exp(math.log(self.fd / 1e-3))), kept(1.0 + 1e-9))
+        if not reach[0] - 0.02 <= self.kept_fraction <= reach[1] + 0.02:
+            raise ValueError(
+                f"SPAM cannot keep {self.kept_fraction:.0%} of these demonstrations: over every fm its "
+                f"intention profile keeps {reach[0]:.0%}..{reach[1]:.0%} of the steps")
+        self.fm = self.fd / best[0]
+        logger.info("SPAM fm = %.4g Hz (M = %.4g) keeps %.1f%% of the steps (asked: %.1f%%)",
+                    self.fm, best[0], 100 * best[1], 100 * self.kept_fraction)
 
     @staticmethod
     def _to_td(profile: dict[str, np.ndarray]) -> TensorDict:
@@ -240,6 +287,9 @@ class SPAMDownsample(EpisodeDownsample):
         x, dims = self._signals(data)
         self._normalized_weights(dims)  # weight length check
         if self.mode == "episode":
+            if self.kept_fraction is not None:
+                self._solve_fm([self._profile_from_x(x[ep.start: ep.start + ep.length], dims)["L"]
+                                for ep in episodes])
             return self
         T = max(ep.length for ep in episodes)
         total = np.zeros((T, x.shape[1]))
@@ -248,6 +298,9 @@ class SPAMDownsample(EpisodeDownsample):
             total[: ep.length] += x[ep.start : ep.start + ep.length]
             count[: ep.length] += 1
         profile = self._profile_from_x(total / count[:, None], dims)
+        if self.kept_fraction is not None:
+            self._solve_fm([profile["L"][: ep.length] for ep in episodes])
+            profile["stride"] = self._stride(profile["L"])
         profile["count"] = count.astype(np.int64)
         self._fitted = self._to_td(profile)
         self._fit_dims = dims
