@@ -224,9 +224,21 @@ def test_act_proxy_samples_spread_with_the_latent():
 
 
 def test_make_accelerator_names():
+    from sril_trl.data.accelerate import is_entropy
+
     assert isinstance(make_accelerator("stride2"), StrideDownsample)
-    with pytest.raises(ValueError, match=r"entropy-guided acceleration needs a proxy ACT checkpoint"):
-        make_accelerator("entropy")
+    for name in ("entropy", "entropy2-6"):
+        with pytest.raises(ValueError, match=r"entropy-guided acceleration needs a proxy ACT checkpoint"):
+            make_accelerator(name)
+    policy = make_policy("act", chunk_size=4, d_model=16, nheads=2, enc_layers=1)
+    accel = make_accelerator("entropy3-6", proxy=policy, entropy={"quantile": 0.4})
+    assert (accel.precise_speed, accel.casual_speed, accel.quantile) == (3, 6, 0.4)
+    assert (make_accelerator("entropy", proxy=policy).precise_speed, accel.method) == (2, "entropy")
+    assert [is_entropy(m) for m in ("entropy", "entropy2-6", "entropy2", "stride3", "idle+entropy")] == [
+        True, True, False, False, False]
+    for name in ("entropy0-4", "entropy2-"):
+        with pytest.raises(ValueError, match=rf"^unknown demo acceleration '{name}'"):
+            make_accelerator(name, proxy=policy)
 
 
 # ---------------------------------------------------------------------- gains travel with the data

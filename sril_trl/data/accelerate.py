@@ -4,7 +4,8 @@ Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, wit
 ``"spamP"`` (SPAM with its ``fm`` solved so that it keeps ~P% of the steps, e.g. ``"spam33"``), ``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
 casual ones, labelled by SPAM's intention, :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase``
 parameters; e.g. ``"phase2-4"``), ``"entropy"`` (entropy-guided, in the manner of
-DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos), ``"idle"`` (pause removal,
+DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos; ``"entropyP-C"``: its precise and casual
+strides P and C, e.g. ``"entropy2-6"``), ``"idle"`` (pause removal,
 :class:`~sril_trl.transforms.idle.IdleRemoval`, with ``idle`` parameters), and stages joined by ``+``
 (``"idle+stride3"``: pauses removed first, then every third remaining step,
 :class:`~sril_trl.transforms.idle.ChainDownsample`). :func:`downsample_dataset` writes the
@@ -23,7 +24,7 @@ Examples:
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -38,11 +39,16 @@ from sril_trl.transforms.downsample import EpisodeDownsample, StrideDownsample
 from sril_trl.transforms.entropy import EntropyDownsample
 from sril_trl.transforms.spam import SPAMDownsample
 
-__all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "ACCELERATION_METHODS"]
+__all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "is_entropy", "ACCELERATION_METHODS"]
 
 logger = logging.getLogger(__name__)
 
-ACCELERATION_METHODS = ("spam", "spamP", "strideN", "phaseP-C", "entropy", "idle", "idle+strideN")
+ACCELERATION_METHODS = ("spam", "spamP", "strideN", "phaseP-C", "entropy", "entropyP-C", "idle", "idle+strideN")
+
+
+def is_entropy(method: str) -> bool:
+    """Whether ``method`` is entropy-guided (``entropy``, ``entropyP-C``): it needs a proxy checkpoint."""
+    return re.fullmatch(r"entropy(\d+-\d+)?", method) is not None
 
 
 def act_proxy_sampler(proxy, samples: int = 16, seed: int = 0):
@@ -93,15 +99,18 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
         from sril_trl.transforms.phase import PhaseDownsample
 
         return PhaseDownsample(int(match.group(1)), int(match.group(2)), **(phase or {}))
-    if method == "entropy":
+    match = re.fullmatch(r"entropy(?:(\d+)-(\d+))?", method)
+    if match and (match.group(1) is None or min(int(match.group(1)), int(match.group(2))) >= 1):
         if proxy is None:
             raise ValueError("entropy-guided acceleration needs a proxy ACT checkpoint (proxy=RUN, --proxy RUN)")
-        return EntropyDownsample(act_proxy_sampler(proxy, samples=samples, seed=seed), **(entropy or {}))
+        speeds = {} if match.group(1) is None else {"precise_speed": int(match.group(1)),
+                                                    "casual_speed": int(match.group(2))}
+        return EntropyDownsample(act_proxy_sampler(proxy, samples=samples, seed=seed), **{**(entropy or {}), **speeds})
     raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
 
 
 _EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), "
-             "'phaseP-C' (P, C >= 1), 'entropy', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
+             "'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
 
 
 def downsample_dataset(

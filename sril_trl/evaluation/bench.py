@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Sequence
 
 from sril_trl import launcher
+from sril_trl.data.accelerate import is_entropy
 from sril_trl.envs.control import ServoGains, parse_gains
 from sril_trl.evaluation import store
 from sril_trl.evaluation.bench_checkpoints import (
@@ -92,7 +93,7 @@ class BenchConfig:
     diffusion: dict = field(default_factory=dict)
     spam: dict = field(default_factory=dict)
     resimulate: bool = False
-    #: demo accelerations of the SRIL checkpoints ("spam", "strideN", "phaseP-C", "entropy")
+    #: demo accelerations of the SRIL checkpoints ("spam", "spamP", "strideN", "phaseP-C", "entropy", "entropyP-C")
     downsample: Sequence[str] = ("spam",)
     #: servo settings (preset names or "arm=..,damping=.." strings); the baselines run under each
     gains: Sequence[str] = ("stock",)
@@ -210,9 +211,9 @@ def _pretrain(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[Se
             proxy = CheckpointJob(task, "act", cfg.train_seeds[0], raw)
             if not entropy:
                 jobs += [CheckpointJob(task, p, s, raw) for s in cfg.train_seeds for p in baselines]
-                jobs += [proxy] if accelerated and "entropy" in cfg.downsample else []
+                jobs += [proxy] if accelerated and any(map(is_entropy, cfg.downsample)) else []
             for method in cfg.downsample if accelerated else ():
-                if (method == "entropy") != entropy:
+                if is_entropy(method) != entropy:
                     continue
                 for gains in dict.fromkeys(data for data, _ in _sril_servos(cfg, sril_gains)):
                     data = _accelerated_dataset(cfg, task, raw, method, gains,
@@ -265,9 +266,9 @@ def check_config(cfg: BenchConfig) -> tuple[list[ServoGains], list[ServoGains]]:
     if any(g not in gains for g in sril_gains):
         raise ValueError("BenchConfig.sril_gains must be some of BenchConfig.gains (the baselines run on each)")
     for method in cfg.downsample:
-        if method != "entropy":
+        if not is_entropy(method):
             make_accelerator(method, spam=cfg.spam)
-    if "entropy" in cfg.downsample and "act" not in {ROWS[v][0] for v in cfg.variants}:
+    if any(map(is_entropy, cfg.downsample)) and "act" not in {ROWS[v][0] for v in cfg.variants}:
         raise ValueError("the entropy acceleration's proxy is the bench's ACT checkpoint: include an ACT row")
     try:  # a typo in --policy fails here, not after the demos are recorded
         for preset in dict.fromkeys(["sril"] + [ROWS[v][0] for v in cfg.variants]):
@@ -337,7 +338,7 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                     rows.append(_row(task, variant, seed, "none", gains, report, RECORDED_GAINS))
             for method in cfg.downsample if srils else ():
                 proxy = None
-                if method == "entropy":  # DemoSpeedup's proxy: a policy trained on the raw demos
+                if is_entropy(method):  # DemoSpeedup's proxy: a policy trained on the raw demos
                     proxy = train_checkpoint(cfg, CheckpointJob(task, "act", cfg.train_seeds[0], raw))
                 for data_gains, gains in _sril_servos(cfg, sril_gains):
                     data = _accelerated_dataset(cfg, task, raw, method, data_gains, proxy)
