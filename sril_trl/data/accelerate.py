@@ -1,7 +1,8 @@
 """Accelerated demo datasets: one of the acceleration transforms applied to a dataset on disk.
 
 Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
-``"spamP"`` (SPAM with its ``fm`` solved so that it keeps ~P% of the steps, e.g. ``"spam33"``), ``"strideN"`` (every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
+``"spamP"`` (SPAM with its ``fm`` solved so that it keeps ~P% of the steps, e.g. ``"spam33"``), ``"strideN"``
+(every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
 casual ones, labelled by SPAM's intention, :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase``
 parameters; e.g. ``"phase2-4"``), ``"entropy"`` (entropy-guided, in the manner of
 DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos; ``"entropyP-C"``: its precise and casual
@@ -105,7 +106,8 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
             raise ValueError("entropy-guided acceleration needs a proxy ACT checkpoint (proxy=RUN, --proxy RUN)")
         speeds = {} if match.group(1) is None else {"precise_speed": int(match.group(1)),
                                                     "casual_speed": int(match.group(2))}
-        return EntropyDownsample(act_proxy_sampler(proxy, samples=samples, seed=seed), **{**(entropy or {}), **speeds})
+        sampler = act_proxy_sampler(proxy, samples=samples, seed=seed)
+        return EntropyDownsample(sampler, **{**(entropy or {}), **speeds})
     raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
 
 

@@ -108,7 +108,8 @@ def make_loss(policy) -> LossModule:
 
         return MaskedDiffusionLoss(policy)
     if policy.preset == "sril" and policy.config.get("cvae"):
-        return MaskedACTLoss(policy, kl_weight=policy.config["kl_weight"], p=1 if policy.config.get("loss") == "l1" else 2)
+        p = 1 if policy.config.get("loss") == "l1" else 2
+        return MaskedACTLoss(policy, kl_weight=policy.config["kl_weight"], p=p)
     if policy.preset == "sril":
         with warnings.catch_warnings():
             # BCLoss lacks the target_actor_network_params annotation torchrl's LossModule checks for

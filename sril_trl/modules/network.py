@@ -1,8 +1,8 @@
 """The network of the chunking policies: :class:`ChunkTransformer` (observation tensors in, physical chunk out).
 
 Tokens: ``sril`` (and ``diffusion``'s encoder) one MLP token of the state concat(qpos, qvel, eeft) (30), one of the
-previous action ``last_action`` (after a CVAE latent token with ``SRILConfig.cvae``); ``act`` the CVAE latent z and qpos (in training a CVAE encoder over [CLS, qpos,
-action chunk] gives mu/log_var); then the image tokens (``obs="pixels"``, a ResNet per camera with a 2D sine
+previous action ``last_action`` (after a CVAE latent token with ``SRILConfig.cvae``); ``act`` the CVAE latent z
+and qpos (in training a CVAE encoder over [CLS, qpos, action chunk] gives mu/log_var); then the image tokens (``obs="pixels"``, a ResNet per camera with a 2D sine
 embedding) or one ``env_state`` token (``obs="state"``). A transformer encoder, and a decoder with K learned
 queries (one pass per chunk). Inputs and outputs are standardized with the training stats (buffers).
 :func:`~sril_trl.modules.make_policy` builds it inside a :class:`~sril_trl.modules.ChunkPolicy`.
