@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -114,18 +113,20 @@ def table(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def validation_grid(args) -> list[dict]:
+    """Every COT x MCOD point on the validation seeds."""
+    return [{"cot": cot, "mcod": mcod,
+             **sweep(args, point_name("val", cot, mcod), VALIDATION_SEED, args.episodes, {"cot": cot, "mcod": mcod})}
+            for cot in args.cots for mcod in args.mcods]
+
+
 def main(argv=None) -> int:
-    args = parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
 
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(1)
-    grid = []
-    for cot in args.cots:
-        for mcod in args.mcods:
-            row = sweep(args, point_name("val", cot, mcod), VALIDATION_SEED, args.episodes, {"cot": cot, "mcod": mcod})
-            grid.append({"cot": cot, "mcod": mcod, **row})
+    grid = validation_grid(args)
     choice = choose(grid)
     defaults = {"cot": 0.9, "mcod": 10}  # SRILOffload's defaults (the d = 0 knobs of these checkpoints)
     reported = []
