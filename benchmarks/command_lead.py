@@ -28,26 +28,39 @@ from sril_trl.evaluation.rollout import TimedPolicy, make_eval_env, run_episode
 from sril_trl.keys import DT
 from sril_trl.modules import load_policy
 from sril_trl.transforms.lead import CommandLead
+from sril_trl.transforms.settle import ARM_DIMS
 
-#: the arm joints of the 14 action dims (6 per arm; dims 6 and 13 are the grippers)
-ARM_DIMS = [*range(6), *range(7, 13)]
+
+
+def evaluate_with(run: str, task: str, gains: str, transform, episodes: int, seed: int) -> dict:
+    """Validation episodes of a checkpoint's ``sril`` execution (its calibrated COT/MCOD on ``gains``) with
+    ``transform`` under the offload (nearer the base env, so it sees every executed command). Steps count
+    every control step the robot ran (a transform's own held steps, ``("settle", "held")``, included)."""
+    policy = load_policy(run, task=task).eval()
+    offload = with_calibration({}, run, task, gains)
+    env = make_eval_env(policy, task, "sril", gains=gains, **offload)
+    env.insert_transform(0, transform)
+    timed = TimedPolicy(policy)
+    results, held = [], []
+    for i in range(episodes):
+        result, rollout = run_episode(env, timed, seed + i)
+        results.append(result)
+        extra = rollout.get(("next", "settle", "held"), None) if rollout is not None else None
+        held.append(int(extra.reshape(-1)[-1]) if extra is not None else 0)
+    env.close()
+    wins = [(r, h) for r, h in zip(results, held) if r.success]
+    return {"run": run, "gains": gains, "episodes": episodes,
+            "successes": len(wins), "max_stage_mean": sum(r.max_stage for r in results) / episodes,
+            "steps_mean": sum(r.control_steps + h for r, h in wins) / len(wins) if wins else None,
+            "held_mean": sum(h for _, h in wins) / len(wins) if wins else None,
+            "calls_mean": sum(r.policy_calls for r, _ in wins) / len(wins) if wins else None,
+            "offload": offload}
 
 
 def evaluate_lead(run: str, task: str, gains: str, lead: float, episodes: int, seed: int,
                   arms_only: bool) -> dict:
-    policy = load_policy(run, task=task).eval()
-    offload = with_calibration({}, run, task, gains)
-    env = make_eval_env(policy, task, "sril", gains=gains, **offload)
-    env.insert_transform(0, CommandLead(lead, dims=ARM_DIMS if arms_only else None))
-    timed = TimedPolicy(policy)
-    results = [run_episode(env, timed, seed + i)[0] for i in range(episodes)]
-    env.close()
-    wins = [r for r in results if r.success]
-    return {"run": run, "gains": gains, "lead": lead, "arms_only": arms_only, "episodes": episodes,
-            "successes": len(wins), "max_stage_mean": sum(r.max_stage for r in results) / episodes,
-            "steps_mean": sum(r.control_steps for r in wins) / len(wins) if wins else None,
-            "calls_mean": sum(r.policy_calls for r in wins) / len(wins) if wins else None,
-            "offload": offload}
+    transform = CommandLead(lead, dims=ARM_DIMS if arms_only else None)
+    return {**evaluate_with(run, task, gains, transform, episodes, seed), "lead": lead, "arms_only": arms_only}
 
 
 def main() -> None:
