@@ -22,6 +22,12 @@ after its observation, executed ``"sync"`` (the robot holds while the policy com
 keeps executing the chunks it has), is in :mod:`sril_trl.transforms.latency`. The sub-steps run in
 :mod:`sril_trl.transforms.substeps`, the diagnostics are in :mod:`sril_trl.transforms.diagnostics`.
 
+Transforms under this one (nearer the base env) see every executed step, the offloaded ones included, but
+the sub-steps run through ``self.parent``, and TorchRL builds a transform's parent env from *clones* of the
+transforms before it. Such a transform must carry per-episode state in the tensordict, as
+:class:`~torchrl.envs.transforms.StepCounter` does (see :class:`~sril_trl.transforms.lead.CommandLead`), not
+on the instance, or the outer steps and the sub-steps would each see half of it.
+
 Examples:
     >>> from tensordict.nn import TensorDictModule
     >>> from torchrl.envs import TransformedEnv
