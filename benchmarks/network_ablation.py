@@ -194,7 +194,8 @@ def main(argv=None) -> int:
     (out / "summary.json").write_text(json.dumps({"command": command, "rows": merged, "per_seed_rows": rows},
                                                  indent=1))
     episodes = bench_config(args, args.factors[0]).episodes
-    text = (f"Command: `{command}`\n\nValidation seeds from {args.eval_seed}; {episodes} episodes per "
+    seeds = "Validation seeds" if args.eval_seed == VALIDATION_SEED else "Seeds"
+    text = (f"Command: `{command}`\n\n{seeds} from {args.eval_seed}; {episodes} episodes per "
             f"training seed ({len(args.train_seeds)}); success (95% interval), successes/episodes; both networks "
             f"run with SRIL's temporal ensemble, no offloading.\n\n" + table(merged, args.tasks))
     (out / "table.md").write_text(text)
