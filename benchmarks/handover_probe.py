@@ -14,12 +14,20 @@ grippers did after the left first touched the cube:
 * ``cube dropped``: the right opens and the cube falls back to the table;
 * ``left misses``: the right opens, the cube stays in the air but the left does not hold it alone.
 
+Episodes the left arm holds but does not restore (furthest stage 3) are classified by the restore phase
+(``restore`` in the report): ``never released`` (the left command never opens after the cube is held),
+``released outside the box`` (the cube ends on the table), ``released on the rim`` (it ends above the table but
+not inside), ``released inside, not restored`` (inside but touched or tilted); with the cube's horizontal offset
+from the box centre and its height over the wall tops when the left first opens (the box's free interior
+leaves 2 cm of play on each side of the cube; the walls' tops are 2.7 cm over the box's origin, the floor's centre).
+
 It also times the hand-over where it happens: the steps from the left's first touch to stage 3, and from the
 left command's closing to the right command's opening (the expert: ~5 steps apart at 50 Hz, i.e. ~2 at stride 3).
 
     python benchmarks/handover_probe.py --run runs/bench/recorded_new/runs/transfer_restore/act_stride3_stock_s0 \\
         --gains firm --episodes 20 --json /tmp/handover_s0.json
     python benchmarks/handover_probe.py --table /tmp/handover_*.json     # the reports side by side
+    python benchmarks/handover_probe.py --table /tmp/handover_*.json --restore --plot /tmp/release.png
 """
 from __future__ import annotations
 
@@ -34,10 +42,73 @@ import torch
 
 LEFT, RIGHT = 6, 13  # the gripper dims of the 14-dim command and of qpos (0 closed, 1 open)
 TABLE_Z = 0.05  # a cube centre below this rests on (or has fallen to) the table
+CUBE, BOX, BOX_QUAT = slice(0, 3), slice(7, 10), slice(10, 14)  # the cube's and the box's poses in env_state
+
+
+def _rotation(quat: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
+    return mat.reshape(3, 3)
+
+
+def left_fingers_xy(qpos: np.ndarray) -> np.ndarray:
+    """[T, 2]: the horizontal position of the left fingers' link frame at each step's joint positions
+    (forward kinematics of the left arm's six joints; the fingers' opening does not move that frame)."""
+    import mujoco
+
+    from sril_trl.envs import AlohaEnv
+
+    env = AlohaEnv("transfer_restore")
+    model, data = env.physics.model.ptr, env.physics.data.ptr
+    fingers = [model.body(f"vx300s_left/{side}_finger_link").id for side in ("left", "right")]
+    out = np.empty((len(qpos), 2))
+    for t, q in enumerate(qpos):
+        data.qpos[0:6] = q[0:6]
+        mujoco.mj_kinematics(model, data)
+        out[t] = data.xpos[fingers, :2].mean(0)
+    env.close()
+    return out
+
+
+def classify_restore(stage: np.ndarray, action: np.ndarray, env_state: np.ndarray,
+                     fingers_xy: np.ndarray | None = None) -> dict:
+    """The restore phase of an episode the left arm held the cube in (stage 3): how the cube was released
+    (``restore``) and, at the left command's first opening after the hold, the cube's horizontal offset from the
+    box centre (``release_offset_cm``) and its height over the box's wall tops (``release_height_cm``)."""
+    from sril_trl.envs.tasks.restore import BOX as BOX_SHAPE
+
+    held = int(np.flatnonzero(stage >= 3)[0])
+    opened = np.flatnonzero(action[held:, LEFT] > 0.5)
+    out: dict = {}
+    if len(opened):
+        t = held + int(opened[0])
+        cube, box = env_state[t, CUBE], env_state[t, BOX]
+        out["release_offset_cm"] = round(100 * float(np.linalg.norm(cube[:2] - box[:2])), 2)
+        out["release_height_cm"] = round(100 * float(cube[2] - box[2] - BOX_SHAPE.wall_top), 2)
+        out["release_xy_cm"] = [round(100 * float(v), 2) for v in cube[:2]]
+        out["box_xy_cm"] = [round(100 * float(v), 2) for v in box[:2]]
+        if fingers_xy is not None:  # where the arm put the fingers, against where the cube is in them
+            out["fingers_xy_cm"] = [round(100 * float(v), 2) for v in fingers_xy[t]]
+    if stage.max() >= 4:
+        out["restore"] = "restored"
+        return out
+    cube, box = env_state[-1, CUBE], env_state[-1, BOX]
+    inside = BOX_SHAPE.contains(box, _rotation(env_state[-1, BOX_QUAT]), cube)
+    if not len(opened):
+        out["restore"] = "never released"
+    elif cube[2] < TABLE_Z and not inside:
+        out["restore"] = "released outside the box"
+    elif not inside:
+        out["restore"] = "released on the rim"
+    else:
+        out["restore"] = "released inside, not restored"
+    return out
 
 
 def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray, qpos: np.ndarray | None = None,
-             eeft: np.ndarray | None = None) -> dict:
+             eeft: np.ndarray | None = None, env_state: np.ndarray | None = None) -> dict:
     """One episode's furthest stage, its class and hand-over timings (steps); with ``qpos`` and ``eeft``, the
     left gripper's command, opening and force at the step the right command first opens after the touch."""
     out = {"max_stage": int(stage.max()), "steps": int(len(stage))}
@@ -52,6 +123,8 @@ def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray, qpos: np
     if stage.max() >= 3:
         out["class"] = "restored" if stage.max() >= 4 else "held by the left, not restored"
         out["touch_to_held"] = int(np.flatnonzero(stage >= 3)[0]) - t2
+        if env_state is not None:
+            out.update(classify_restore(stage, action, env_state, None if qpos is None else left_fingers_xy(qpos)))
     elif not len(left_closed):
         out["class"] = "left never closes"
     elif not len(right_open):
@@ -79,9 +152,9 @@ def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offloa
     env.close()
     stage = td["next", keys.STAGE].reshape(-1).numpy()
     action = td["next", keys.LAST_ACTION].reshape(len(stage), -1).numpy()  # the command executed at each step
-    cube_z = td["next", "observation", "env_state"][:, 2].numpy()
-    return classify(stage, action, cube_z, td["next", "observation", "qpos"].numpy(),
-                    td["next", "observation", "eeft"].numpy())
+    env_state = td["next", "observation", "env_state"].numpy()
+    return classify(stage, action, env_state[:, 2], td["next", "observation", "qpos"].numpy(),
+                    td["next", "observation", "eeft"].numpy(), env_state)
 
 
 def expert_episode(seed: int) -> dict:
@@ -91,8 +164,9 @@ def expert_episode(seed: int) -> dict:
 
     demo, _ = run_expert("transfer_restore", seed)
     stage = demo["next", keys.STAGE].reshape(-1).numpy()
-    return classify(stage, demo[keys.ACTION_KEY].numpy(), demo["next", "observation", "env_state"][:, 2].numpy(),
-                    demo["next", "observation", "qpos"].numpy(), demo["next", "observation", "eeft"].numpy())
+    env_state = demo["next", "observation", "env_state"].numpy()
+    return classify(stage, demo[keys.ACTION_KEY].numpy(), env_state[:, 2], demo["next", "observation", "qpos"].numpy(),
+                    demo["next", "observation", "eeft"].numpy(), env_state)
 
 
 CLASSES = ("restored", "held by the left, not restored", "cube dropped", "left misses", "right never opens",
@@ -119,6 +193,69 @@ def table(reports: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+RESTORE_CLASSES = ("restored", "never released", "released outside the box", "released on the rim",
+                   "released inside, not restored")
+
+
+def restore_table(reports: list[dict]) -> str:
+    """One row per probe report, over the episodes the left arm held the cube in: the restore classes' counts,
+    the median release offset from the box centre and height over its walls (restored / not restored)."""
+    head = ["checkpoint", "servos", "held by the left", *RESTORE_CLASSES,
+            "offset at release, cm: restored / not", "height over the walls, cm: restored / not"]
+    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    for r in reports:
+        eps = [e for e in r["episodes"] if "restore" in e]
+        counts = Counter(e["restore"] for e in eps)
+
+        def median(key, restored):
+            values = [e[key] for e in eps if key in e and (e["restore"] == "restored") == restored]
+            return f"{np.median(values):.1f}" if values else "-"
+
+        lines.append(f"| {Path(r['run']).name if r['run'] != 'None' else 'scripted expert'} | {r['gains'] or '-'} | "
+                     f"{len(eps)} | " + " | ".join(str(counts.get(c, 0)) for c in RESTORE_CLASSES) +
+                     f" | {median('release_offset_cm', True)} / {median('release_offset_cm', False)} | "
+                     f"{median('release_height_cm', True)} / {median('release_height_cm', False)} |")
+    return "\n".join(lines) + "\n"
+
+
+def restore_plot(reports: list[dict], out: Path) -> None:
+    """One panel per report: at each held episode's release, the cube's and the left fingers' horizontal offsets
+    from the box centre (cm), restored episodes filled, failed ones hollow; the square is the cube centre's
+    2 cm of play inside the box."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(reports), figsize=(2.8 * len(reports), 2.6), sharex=True, sharey=True,
+                             squeeze=False)
+    for ax, r in zip(axes[0], reports):
+        eps = [e for e in r["episodes"] if "release_xy_cm" in e]
+        for restored, style in ((True, dict(facecolors="C0")), (False, dict(facecolors="none"))):
+            sel = [e for e in eps if (e["restore"] == "restored") == restored]
+            if not sel:
+                continue
+            box = np.array([e["box_xy_cm"] for e in sel])
+            cube = np.array([e["release_xy_cm"] for e in sel]) - box
+            ax.scatter(cube[:, 0], cube[:, 1], edgecolors="C0", s=22, **style,
+                       label="cube, " + ("restored" if restored else "not restored"))
+            if all("fingers_xy_cm" in e for e in sel):
+                fingers = np.array([e["fingers_xy_cm"] for e in sel]) - box
+                ax.scatter(fingers[:, 0], fingers[:, 1], marker="x" if restored else "+", color="C3", s=22,
+                           label="fingers, " + ("restored" if restored else "not restored"))
+        ax.add_patch(plt.Rectangle((-2, -2), 4, 4, fill=False, ls="--", color="gray"))
+        name = Path(r["run"]).name if r["run"] != "None" else "scripted expert"
+        # a cube that fell far off the table edge would stretch the panel: the view stops at 11 cm
+        ax.set(title=f"{name}\n{r['gains'] or 'stock'}", xlabel="x - box x (cm)", aspect="equal", xlim=(-11, 5),
+               ylim=(-5, 5))
+        ax.title.set_fontsize(8)
+    axes[0][0].set_ylabel("y - box y (cm)")
+    axes[0][-1].legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     from sril_trl.envs.control import parse_gains
     from sril_trl.evaluation.calibrate import with_calibration
@@ -134,9 +271,14 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--table", nargs="+", type=Path, default=None, metavar="JSON",
                    help="print the markdown table of these probe reports and exit")
+    p.add_argument("--restore", action="store_true", help="with --table: the restore phase's table")
+    p.add_argument("--plot", type=Path, default=None, help="with --table: a PNG of the release offsets")
     args = p.parse_args(argv)
     if args.table:
-        sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
+        reports = [json.loads(path.read_text()) for path in args.table]
+        sys.stdout.write((restore_table if args.restore else table)(reports))
+        if args.plot:
+            restore_plot(reports, args.plot)
         return 0
     torch.set_num_threads(1)
     task = "transfer_restore"

@@ -43,3 +43,57 @@ def test_table_counts_and_openings():
               "classes": {"cube dropped": 2, "restored": 1}}
     row = probe.table([report]).splitlines()[2]
     assert row == "| act_s0 | firm | 3 | 1 | 0 | 2 | 0 | 0 | 0 | 0 | 0 | 0.25 / 0.60 |"
+
+
+def restore_trace(left_open_at=None, cube_end=(0.0, 0.5, 0.2), restored=False):
+    """Held by the left from step 4 (stage 3); the box at (0, 0.5) on the table, upright; the left command
+    opens from ``left_open_at``; the cube at (0.01, 0.5, 0.1) until step 8, then at ``cube_end``."""
+    stage = np.array([0, 1, 2, 2, 3, 3, 3, 3, 3, 3, 3, 4 if restored else 3])
+    action = np.zeros((T, 14))
+    if left_open_at is not None:
+        action[left_open_at:, probe.LEFT] = 1.0
+    env_state = np.zeros((T, 14))
+    env_state[:, 7:10] = (0.0, 0.5, 0.003)
+    env_state[:, 10] = 1.0  # the box upright (identity quaternion)
+    env_state[:8, 0:3] = (0.01, 0.5, 0.1)
+    env_state[8:, 0:3] = cube_end
+    return probe.classify_restore(stage, action, env_state)
+
+
+def test_restore_classes():
+    assert restore_trace()["restore"] == "never released" and "release_offset_cm" not in restore_trace()
+    outside = restore_trace(left_open_at=6, cube_end=(0.1, 0.5, 0.02))
+    assert outside["restore"] == "released outside the box"
+    # released at step 6: the cube 1 cm off the box centre, 10 - 0.3 - 2.7 = 7 cm over the walls' tops
+    assert outside["release_offset_cm"] == 1.0 and outside["release_height_cm"] == 7.0
+    assert restore_trace(left_open_at=6, cube_end=(0.05, 0.5, 0.055))["restore"] == "released on the rim"
+    assert restore_trace(left_open_at=6, cube_end=(0.0, 0.5, 0.025))["restore"] == "released inside, not restored"
+    assert restore_trace(left_open_at=6, cube_end=(0.0, 0.5, 0.025), restored=True)["restore"] == "restored"
+
+
+def test_restore_table():
+    episodes = [{"class": "restored", "restore": "restored", "release_offset_cm": 0.5, "release_height_cm": 2.0},
+                {"class": "held by the left, not restored", "restore": "released outside the box",
+                 "release_offset_cm": 5.0, "release_height_cm": 3.0},
+                {"class": "held by the left, not restored", "restore": "never released"},
+                {"class": "cube dropped"}]
+    row = probe.restore_table([{"run": "runs/x/act_s0", "gains": "stock", "episodes": episodes}]).splitlines()[2]
+    assert row == "| act_s0 | stock | 3 | 1 | 1 | 1 | 0 | 0 | 0.5 / 5.0 | 2.0 / 3.0 |"
+
+
+def test_grasp_depth_rows_count_restores_and_the_failed_offsets():
+    grasp = load_benchmark("grasp_depth")
+    held = {"class": "held by the left, not restored", "max_stage": 3}
+    seed0 = [{**held, "restore": "released outside the box", "release_xy_cm": [-18.0, 50.0], "box_xy_cm": [-15.0, 50.0],
+              "fingers_xy_cm": [-22.0, 50.0]},
+             {"class": "restored", "max_stage": 4, "restore": "restored", "release_xy_cm": [-15.0, 50.0],
+              "box_xy_cm": [-15.0, 50.0], "fingers_xy_cm": [-21.0, 50.0]}]
+    seed1 = [{**held, "restore": "released on the rim", "release_xy_cm": [-14.0, 40.0], "box_xy_cm": [-10.0, 40.0],
+              "fingers_xy_cm": [-18.0, 40.0]}, {"class": "no touch", "max_stage": 0}]
+    row = grasp.row(0.02, [{"episodes": seed0}, {"episodes": seed1}])
+    assert row["episodes"] == 4 and row["held"] == 3 and row["restored"] == 1 and row["per_seed"] == [1, 0]
+    assert row["fail_offset_x_cm"] == -3.5  # the median of -3 and -4
+    # the cube sits 4, 6 and 4 cm ahead of the fingers: sd sqrt(8/9)
+    assert abs(row["cube_to_fingers_x_cm_sd"] - (8 / 9) ** 0.5) < 1e-12
+    line = grasp.table([row]).splitlines()[2]
+    assert line == "| +-2 cm | 4 | 3 | 1 (25%) | 1/0 | 1 / 1 | -3.5 |"

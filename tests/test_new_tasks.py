@@ -252,3 +252,20 @@ def test_episode_limits_follow_the_rule():
     from sril_trl.envs import make_env
 
     assert make_env("bimanual_stack", seed=0).max_steps == 750
+
+
+def test_transfer_restore_grasp_depth_moves_the_take_and_the_drop_together(monkeypatch):
+    task = TASKS["transfer_restore"]
+    poses = task.sample_object_poses(np.random.default_rng(3))
+    left0, right0 = task.expert_waypoints(*start_mocap_poses(), poses)
+    assert task.grasp_depth(poses) == 0.0  # the default: the fixed depth
+    monkeypatch.setattr(task, "grasp_depth_jitter", 0.02)
+    depth = task.grasp_depth(poses)
+    assert 0 < abs(depth) <= 0.02 and task.grasp_depth(poses.copy()) == depth  # a function of the poses
+    left, right = task.expert_waypoints(*start_mocap_poses(), poses)
+    moved = [i for i, (a, b) in enumerate(zip(left0, left)) if not np.allclose(a.xyz, b.xyz)]
+    # the take (move in, close, hold) and the drop (over the box, settle, drop, retreat, stay) move by depth in x
+    assert moved == [3, 4, 5, 7, 8, 9, 10, 11]
+    for i in moved:
+        np.testing.assert_allclose(np.asarray(left[i].xyz) - left0[i].xyz, [depth, 0, 0], atol=1e-12)
+    assert all(np.allclose(a.xyz, b.xyz) for a, b in zip(right0, right))  # the right arm's plan is unchanged

@@ -95,6 +95,10 @@ class TransferRestore(_RestoreTask):
     columns = (("Transfer", 3), ("Restore", 4))
     max_steps = 850  # 1.8x the expert's mean first-success step (447.5), rounded up to 50
     demo_steps = 500  # the expert's demos end at its last waypoint, as before the limit was raised
+    #: half range (m) of a per-episode grasp depth at the hand-over: the left fingers close this much further
+    #: along +x over the cube (or less far), and the drop point moves with them so the cube still lands in the
+    #: box centre; drawn from a generator seeded by the episode's object poses (0: the fixed depth)
+    grasp_depth_jitter: float = 0.0
 
     def sample_object_poses(self, rng):
         cube = uniform_pose(rng, (0.0, 0.2), (0.4, 0.6), CUBE_HALF)  # ACT's transfer-cube range
@@ -126,17 +130,21 @@ class TransferRestore(_RestoreTask):
         meet_left_quat = axis_angle_quat([1, 0, 0], 90)
         meet = np.array([0, 0.5, 0.25])
         grasp = np.array([0, 0, 0.015])
+        # the left fingers close `depth` further along +x than the fixed depth; the cube then sits `depth`
+        # closer to them, so the drop point moves by `depth` too (the gripper's x axis stays the world's)
+        depth = np.array([self.grasp_depth(object_poses), 0, 0])
         # the left arm drops the cube from 1.5 cm over the walls, the gripper horizontal; the cube
         # hangs about `hang` ahead of the left grasp point
         hang = np.array([-0.007, 0, 0])
-        drop = np.array([box[0], box[1], self.box.rest_z + self.box.wall_top + CUBE_HALF + 0.015]) - hang
+        drop = np.array([box[0], box[1], self.box.rest_z + self.box.wall_top + CUBE_HALF + 0.015]) - hang + depth
+        take = meet + [0.02, 0, -0.02] + depth
         left = [
             Waypoint(0, init_left[:3], init_left[3:], 0),  # sleep
             Waypoint(120, meet + [-0.1, 0, -0.02], meet_left_quat, 1),  # approach meet position
             Waypoint(270, meet + [-0.1, 0, -0.02], meet_left_quat, 1),  # wait for the cube to settle
-            Waypoint(310, meet + [0.02, 0, -0.02], meet_left_quat, 1),  # move to meet position
-            Waypoint(330, meet + [0.02, 0, -0.02], meet_left_quat, 0),  # close gripper
-            Waypoint(350, meet + [0.02, 0, -0.02], meet_left_quat, 0),  # hold while the right lets go
+            Waypoint(310, take, meet_left_quat, 1),  # move to meet position
+            Waypoint(330, take, meet_left_quat, 0),  # close gripper
+            Waypoint(350, take, meet_left_quat, 0),  # hold while the right lets go
             Waypoint(380, meet + [-0.1, 0, -0.02], meet_left_quat, 0),  # take the cube away
             Waypoint(420, drop, IDENTITY_QUAT, 0),  # over the box, turning the wrist
             Waypoint(435, drop, IDENTITY_QUAT, 0),  # settle
@@ -157,6 +165,14 @@ class TransferRestore(_RestoreTask):
             Waypoint(500, meet + [0.1, 0, 0.02], pick_quat, 1),  # stay
         ]
         return left, right
+
+    def grasp_depth(self, object_poses) -> float:
+        """The episode's grasp depth offset (m), in [-grasp_depth_jitter, grasp_depth_jitter]; a function of
+        its object poses, so a demo and its replays agree."""
+        if not self.grasp_depth_jitter:
+            return 0.0
+        seed = np.frombuffer(np.asarray(object_poses, dtype=np.float64).tobytes(), dtype=np.uint32)
+        return float(np.random.default_rng(seed).uniform(-1, 1)) * self.grasp_depth_jitter
 
 
 @register_task
