@@ -17,9 +17,11 @@ grippers did after the left first touched the cube:
 Episodes the left arm holds but does not restore (furthest stage 3) are classified by the restore phase
 (``restore`` in the report): ``never released`` (the left command never opens after the cube is held),
 ``released outside the box`` (the cube ends on the table), ``released on the rim`` (it ends above the table but
-not inside), ``released inside, not restored`` (inside but touched or tilted); with the cube's horizontal offset
-from the box centre and its height over the wall tops when the left first opens (the box's free interior
-leaves 2 cm of play on each side of the cube; the walls' tops are 2.7 cm over the box's origin, the floor's centre).
+not inside), ``released inside, not restored`` (inside but touched or tilted). For every held episode it also
+records the cube's horizontal offset from the box centre and its height over the wall tops when the left command
+first opens (the box's free interior leaves 2 cm of play on each side of the cube; the walls' tops are 2.7 cm
+over the box's origin, the floor's centre), and the left fingers' and the cube's positions then and when the left
+first holds the cube alone (the fingers by forward kinematics of the left arm's joints).
 
 It also times the hand-over where it happens: the steps from the left's first touch to stage 3, and from the
 left command's closing to the right command's opening (the expert: ~5 steps apart at 50 Hz, i.e. ~2 at stride 3).
@@ -82,6 +84,9 @@ def classify_restore(stage: np.ndarray, action: np.ndarray, env_state: np.ndarra
     held = int(np.flatnonzero(stage >= 3)[0])
     opened = np.flatnonzero(action[held:, LEFT] > 0.5)
     out: dict = {}
+    if fingers_xy is not None:  # where the grasp was made: the fingers and the cube when the left first holds it
+        out["held_fingers_xy_cm"] = [round(100 * float(v), 2) for v in fingers_xy[held]]
+        out["held_cube_xy_cm"] = [round(100 * float(v), 2) for v in env_state[held, CUBE][:2]]
     if len(opened):
         t = held + int(opened[0])
         cube, box = env_state[t, CUBE], env_state[t, BOX]
@@ -198,23 +203,35 @@ RESTORE_CLASSES = ("restored", "never released", "released outside the box", "re
 
 
 def restore_table(reports: list[dict]) -> str:
-    """One row per probe report, over the episodes the left arm held the cube in: the restore classes' counts,
-    the median release offset from the box centre and height over its walls (restored / not restored)."""
+    """One row per probe report, over the episodes the left arm held the cube in: the restore classes' counts and
+    medians (restored / not restored) of the release offset from the box centre, the height over its walls, how
+    far ahead of the left fingers' frame the cube is held (the grasp depth) and the cube's x at the hold."""
     head = ["checkpoint", "servos", "held by the left", *RESTORE_CLASSES,
-            "offset at release, cm: restored / not", "height over the walls, cm: restored / not"]
+            "offset at release, cm: restored / not", "height over the walls, cm: restored / not",
+            "cube ahead of the fingers in x, cm: restored / not", "cube's x at the hold, cm: restored / not"]
     lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
     for r in reports:
         eps = [e for e in r["episodes"] if "restore" in e]
         counts = Counter(e["restore"] for e in eps)
 
+        def value(e, key):
+            if key == "ahead_cm":  # how far ahead of the left fingers' frame the cube is held: the grasp depth
+                return e["release_xy_cm"][0] - e["fingers_xy_cm"][0] if "fingers_xy_cm" in e else None
+            if key == "held_x_cm":  # where the right arm had brought the cube when the left took it
+                return e["held_cube_xy_cm"][0] if "held_cube_xy_cm" in e else None
+            return e.get(key)
+
         def median(key, restored):
-            values = [e[key] for e in eps if key in e and (e["restore"] == "restored") == restored]
+            values = [value(e, key) for e in eps if (e["restore"] == "restored") == restored]
+            values = [v for v in values if v is not None]
             return f"{np.median(values):.1f}" if values else "-"
 
         lines.append(f"| {Path(r['run']).name if r['run'] != 'None' else 'scripted expert'} | {r['gains'] or '-'} | "
                      f"{len(eps)} | " + " | ".join(str(counts.get(c, 0)) for c in RESTORE_CLASSES) +
                      f" | {median('release_offset_cm', True)} / {median('release_offset_cm', False)} | "
-                     f"{median('release_height_cm', True)} / {median('release_height_cm', False)} |")
+                     f"{median('release_height_cm', True)} / {median('release_height_cm', False)} | "
+                     f"{median('ahead_cm', True)} / {median('ahead_cm', False)} | "
+                     f"{median('held_x_cm', True)} / {median('held_x_cm', False)} |")
     return "\n".join(lines) + "\n"
 
 

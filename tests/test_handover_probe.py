@@ -72,13 +72,15 @@ def test_restore_classes():
 
 
 def test_restore_table():
-    episodes = [{"class": "restored", "restore": "restored", "release_offset_cm": 0.5, "release_height_cm": 2.0},
+    episodes = [{"class": "restored", "restore": "restored", "release_offset_cm": 0.5, "release_height_cm": 2.0,
+                 "release_xy_cm": [-15.0, 50.0], "fingers_xy_cm": [-21.0, 50.0], "held_cube_xy_cm": [1.0, 50.0]},
                 {"class": "held by the left, not restored", "restore": "released outside the box",
-                 "release_offset_cm": 5.0, "release_height_cm": 3.0},
+                 "release_offset_cm": 5.0, "release_height_cm": 3.0, "release_xy_cm": [-18.0, 50.0],
+                 "fingers_xy_cm": [-22.0, 50.0]},
                 {"class": "held by the left, not restored", "restore": "never released"},
                 {"class": "cube dropped"}]
     row = probe.restore_table([{"run": "runs/x/act_s0", "gains": "stock", "episodes": episodes}]).splitlines()[2]
-    assert row == "| act_s0 | stock | 3 | 1 | 1 | 1 | 0 | 0 | 0.5 / 5.0 | 2.0 / 3.0 |"
+    assert row == "| act_s0 | stock | 3 | 1 | 1 | 1 | 0 | 0 | 0.5 / 5.0 | 2.0 / 3.0 | 6.0 / 4.0 | 1.0 / - |"
 
 
 def test_grasp_depth_rows_count_restores_and_the_failed_offsets():
