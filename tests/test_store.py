@@ -65,3 +65,40 @@ def test_a_new_cache_round_trips(tmp_path):
     save_report(path, {"task": "bimanual_stack", "seeds": [100, 101], "episodes": [{}, {}]}, settings())
     assert json.loads(path.read_text())["sweep_settings"]["max_steps"] == get_task("bimanual_stack").max_steps
     assert cached_report(path, settings())["seeds"] == [100, 101]
+
+
+def _summary(command, tasks, steps=3000, rows=None):
+    rows = rows if rows is not None else [{"task": t, "variant": "act_te"} for t in tasks]
+    return {"command": command, "machine": "m", "config": {"tasks": list(tasks), "steps": steps, "workers": 1},
+            "rows": rows}
+
+
+def test_a_bench_run_one_task_at_a_time_keeps_every_tasks_rows(tmp_path):
+    from sril_trl.evaluation.store import merge_other_tasks, write_summary
+
+    first = _summary("bench --tasks a,b", ["a", "b"])
+    second = merge_other_tasks({**_summary("bench --tasks c", ["c"]), "config": {"tasks": ["c"], "steps": 3000,
+                                                                                 "workers": 2}}, first)
+    assert [r["task"] for r in second["rows"]] == ["a", "b", "c"] and second["config"]["tasks"] == ["a", "b", "c"]
+    assert second["other_tasks_from"] == [{"command": "bench --tasks a,b", "tasks": ["a", "b"]}]
+    # b again: a keeps the first command, c the second, b is this run's own
+    third = merge_other_tasks(_summary("bench --tasks b", ["b"], rows=[{"task": "b", "variant": "new"}]), second)
+    assert [(r["task"], r["variant"]) for r in third["rows"]] == [("a", "act_te"), ("c", "act_te"), ("b", "new")]
+    assert third["other_tasks_from"] == [{"command": "bench --tasks a,b", "tasks": ["a"]},
+                                         {"command": "bench --tasks c", "tasks": ["c"]}]
+    write_summary(third, tmp_path, lambda s: "TABLE\n")
+    assert (tmp_path / "table.md").read_text() == (
+        "Command: `bench --tasks b`\n\nRows of a from: `bench --tasks a,b`\n\nRows of c from: `bench --tasks c`\n\n"
+        "Machine: m\n\nTABLE\n\n")
+
+
+def test_a_bench_of_other_settings_replaces_the_previous_rows_with_a_warning(caplog):
+    from sril_trl.evaluation.store import merge_other_tasks
+
+    new = _summary("bench --tasks c --steps 10000", ["c"], steps=10000)
+    with caplog.at_level("WARNING"):
+        assert merge_other_tasks(new, _summary("bench --tasks a", ["a"])) is new
+    assert "the previous summary.json (tasks ['a']) was made with other settings (steps): its rows are replaced" \
+        in caplog.text
+    assert merge_other_tasks(new, None) is new
+    assert merge_other_tasks(new, _summary("bench --tasks c", ["c"], steps=10000)) is new  # the same tasks: replaced

@@ -31,6 +31,7 @@ Examples:
 """
 from __future__ import annotations
 
+import json
 import logging
 import re
 from dataclasses import dataclass, field
@@ -353,7 +354,9 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                         report = _evaluate_row(cfg, task, variant, seed, accelerated[preset], gains,
                                                _result_file(cfg, task, variant, seed, method, gains, data_gains))
                         rows.append(_row(task, variant, seed, method, gains, report, data_gains, cfg.resimulate))
-    summary = run_summary(command, cfg, rows)
+    previous = cfg.out / "summary.json"
+    summary = store.merge_other_tasks(run_summary(command, cfg, rows),
+                                      json.loads(previous.read_text()) if previous.is_file() else None)
     write_reports(summary, cfg.out)
     return summary
 

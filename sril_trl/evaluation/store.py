@@ -198,6 +198,54 @@ def run_summary(command: str, cfg, rows: list[dict]) -> dict:
     }
 
 
+#: config fields that say where and how a bench ran, not what it measured: a summary of other tasks made with
+#: other values of these is still the same benchmark
+EXECUTION_FIELDS = ("tasks", "workers", "train_jobs", "root", "cache")
+
+
+def merge_other_tasks(summary: dict, previous: dict | None) -> dict:
+    """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
+    are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`), so a bench run one task at a time
+    keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all and ``"other_tasks_from"``
+    the earlier commands whose rows it keeps. A previous summary of another configuration is replaced, with a
+    warning naming the fields that differ and the tasks whose rows go.
+
+    Examples:
+        >>> old = {"command": "bench --tasks a", "config": {"tasks": ["a"], "steps": 3}, "rows": [{"task": "a"}]}
+        >>> new = {"command": "bench --tasks b", "config": {"tasks": ["b"], "steps": 3}, "rows": [{"task": "b"}]}
+        >>> merged = merge_other_tasks(new, old)
+        >>> [r["task"] for r in merged["rows"]], merged["config"]["tasks"], merged["other_tasks_from"]
+        (['a', 'b'], ['a', 'b'], [{'command': 'bench --tasks a', 'tasks': ['a']}])
+    """
+    if not previous or not previous.get("rows"):
+        return summary
+    tasks = list(summary["config"]["tasks"])
+    kept = [r for r in previous["rows"] if r.get("task") not in tasks]
+    if not kept:
+        return summary
+    other_tasks = list(dict.fromkeys(r["task"] for r in kept))
+    differ = sorted(k for k in set(summary["config"]) | set(previous.get("config", {}))
+                    if k not in EXECUTION_FIELDS and summary["config"].get(k) != previous.get("config", {}).get(k))
+    if differ:
+        logger.warning("the previous summary.json (tasks %s) was made with other settings (%s): its rows are "
+                       "replaced; rerun those tasks with this configuration to keep them", other_tasks,
+                       ", ".join(differ))
+        return summary
+    earlier = [{"command": e["command"], "tasks": [t for t in e["tasks"] if t in other_tasks]}
+               for e in previous.get("other_tasks_from", [])]
+    earlier = [e for e in earlier if e["tasks"]]
+    earlier_tasks = {t for e in earlier for t in e["tasks"]}
+    own = [t for t in other_tasks if t not in earlier_tasks]
+    if own:
+        earlier.append({"command": previous.get("command", ""), "tasks": own})
+    order = [t for t in previous["config"].get("tasks", []) if t in other_tasks] + tasks
+    logger.info("summary.json keeps the rows of %s from the previous run", ", ".join(other_tasks))
+    return {**summary, "config": {**summary["config"], "tasks": list(dict.fromkeys(order + other_tasks))},
+            "rows": sorted(kept + summary["rows"], key=lambda r: order.index(r["task"]) if r["task"] in order
+                           else len(order)),
+            "other_tasks_from": earlier}
+
+
 def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
                   plot: Callable[[dict, Path], object] | None = None, plot_name: str = "") -> None:
     """Write ``out/summary.json``, ``out/table.md`` (the command and the machine, then ``table(summary)``) and,
@@ -205,7 +253,10 @@ def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(summary, out / "summary.json")
-    header = f"Command: `{summary['command']}`\n\nMachine: {summary['machine']}\n\n"
+    header = f"Command: `{summary['command']}`\n\n"
+    for earlier in summary.get("other_tasks_from", []):
+        header += f"Rows of {', '.join(earlier['tasks'])} from: `{earlier['command']}`\n\n"
+    header += f"Machine: {summary['machine']}\n\n"
     (out / "table.md").write_text(header + table(summary) + "\n")
     if plot is None:
         return
