@@ -174,6 +174,14 @@ def expert_episode(seed: int) -> dict:
                     demo["next", "observation", "eeft"].numpy(), env_state)
 
 
+def checkpoint_name(run: str) -> str:
+    """A report's checkpoint as a table names it: the run folder, ``RUN @STEP`` for a learning-curve point."""
+    if run == "None":
+        return "scripted expert"
+    path = Path(run)
+    return f"{path.parent.parent.name} @{path.name}" if path.parent.name == "steps" else path.name
+
+
 CLASSES = ("restored", "held by the left, not restored", "cube dropped", "left misses", "right never opens",
            "left never closes", "lifted, left never touches", "no touch")
 
@@ -193,7 +201,7 @@ def table(reports: list[dict]) -> str:
 
         counts = [str(r["classes"].get(c, 0)) for c in CLASSES]
         held = opening(("restored", "held by the left, not restored"))
-        lines.append(f"| {Path(r['run']).name if r['run'] != 'None' else 'scripted expert'} | {r['gains'] or '-'} | "
+        lines.append(f"| {checkpoint_name(r['run'])} | {r['gains'] or '-'} | "
                      f"{len(eps)} | " + " | ".join(counts) + f" | {opening(('cube dropped',))} / {held} |")
     return "\n".join(lines) + "\n"
 
@@ -226,7 +234,7 @@ def restore_table(reports: list[dict]) -> str:
             values = [v for v in values if v is not None]
             return f"{np.median(values):.1f}" if values else "-"
 
-        lines.append(f"| {Path(r['run']).name if r['run'] != 'None' else 'scripted expert'} | {r['gains'] or '-'} | "
+        lines.append(f"| {checkpoint_name(r['run'])} | {r['gains'] or '-'} | "
                      f"{len(eps)} | " + " | ".join(str(counts.get(c, 0)) for c in RESTORE_CLASSES) +
                      f" | {median('release_offset_cm', True)} / {median('release_offset_cm', False)} | "
                      f"{median('release_height_cm', True)} / {median('release_height_cm', False)} | "
@@ -261,7 +269,7 @@ def restore_plot(reports: list[dict], out: Path) -> None:
                 ax.scatter(fingers[:, 0], fingers[:, 1], marker="x" if restored else "+", color="C3", s=22,
                            label="fingers, " + ("restored" if restored else "not restored"))
         ax.add_patch(plt.Rectangle((-2, -2), 4, 4, fill=False, ls="--", color="gray"))
-        name = Path(r["run"]).name if r["run"] != "None" else "scripted expert"
+        name = checkpoint_name(r["run"])
         # a cube that fell far off the table edge would stretch the panel: the view stops at 11 cm
         ax.set(title=f"{name}\n{r['gains'] or 'stock'}", xlabel="x - box x (cm)", aspect="equal", xlim=(-11, 5),
                ylim=(-5, 5))

@@ -15,6 +15,10 @@ steps, in that order) within ``--within`` points (default 5) of the task's best 
     python benchmarks/learning_curve.py --tasks bimanual_stack --configs small,large --demos 50,100 \\
         --steps 3000,10000,30000 --episodes 20
 
+``--saved-only``: train nothing; evaluate the points whose weights a (running or interrupted) training has
+already kept, so a curve's early points are read while it trains (the summary gets those rows; the last point
+appears when its training has finished).
+
 ``--smoke``: a tiny model, 2 demos, steps 2,4, 1 episode of 10 steps (a minutes-long check of every stage).
 """
 from __future__ import annotations
@@ -51,6 +55,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--within", type=float, default=5.0, help="points of success from the best the choice may lose")
     p.add_argument("--work", type=Path, default=Path("runs/curves"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/learning_curves"))
+    p.add_argument("--saved-only", action="store_true",
+                   help="train nothing: evaluate only the points whose weights are already kept")
     p.add_argument("--smoke", action="store_true")
     args = p.parse_args(argv)
     split = lambda text, cast=str: [cast(v) for v in text.split(",") if v]  # noqa: E731
@@ -75,11 +81,21 @@ def demos(args, task: str, count: int) -> Path:
     return path
 
 
+def curve_run(args, task: str, config: str, count: int) -> Path:
+    return args.work / "runs" / task / f"act_{config}_d{count}_s{args.seed}"
+
+
+def saved_points(run: Path, steps: list[int]) -> list[int]:
+    """The points of ``steps`` whose weights ``run`` holds: the kept copies, and the last one once trained."""
+    kept = [s for s in steps[:-1] if (run / "steps" / str(s) / "checkpoint.pt").exists()]
+    return kept + ([steps[-1]] if (run / "done.json").exists() else [])
+
+
 def train_curve(args, task: str, config: str, count: int) -> Path:
     """One training to the last point, keeping the others; returns its run folder."""
     from sril_trl.train import TrainConfig, train
 
-    run = args.work / "runs" / task / f"act_{config}_d{count}_s{args.seed}"
+    run = curve_run(args, task, config, count)
     if not (run / "done.json").exists():
         cfg = CONFIGS[config]
         train(TrainConfig(data=str(demos(args, task, count)), preset="act", out=str(run), steps=args.steps[-1],
@@ -184,8 +200,12 @@ def main(argv=None) -> int:
     for task in args.tasks:
         for count in args.demos:
             for config in args.configs:
-                run = train_curve(args, task, config, count)
-                for step in args.steps:
+                if args.saved_only:
+                    run = curve_run(args, task, config, count)
+                    points = saved_points(run, args.steps)
+                else:
+                    run, points = train_curve(args, task, config, count), args.steps
+                for step in points:
                     report = evaluate_point(args, task, point_run(run, step, args.steps[-1]),
                                             f"{config}_d{count}_s{args.seed}_{step}")
                     wins = sum(bool(e["success"]) for e in report["episodes"])

@@ -99,3 +99,9 @@ def test_grasp_depth_rows_count_restores_and_the_failed_offsets():
     assert abs(row["cube_to_fingers_x_cm_sd"] - (8 / 9) ** 0.5) < 1e-12
     line = grasp.table([row]).splitlines()[2]
     assert line == "| +-2 cm | 4 | 3 | 1 (25%) | 1/0 | 1 / 1 | -3.5 |"
+
+
+def test_checkpoint_names():
+    assert probe.checkpoint_name("None") == "scripted expert"
+    assert probe.checkpoint_name("runs/bench/x/act_s0") == "act_s0"
+    assert probe.checkpoint_name("runs/curves/runs/t/act_small_d50_s0/steps/10000") == "act_small_d50_s0 @10000"

@@ -40,3 +40,20 @@ def test_smoke_run_trains_once_and_caches(tmp_path, monkeypatch):
     assert curve.main(argv) == 0
     again = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert again["rows"] == summary["rows"] and len(again["commands"]) == 1
+
+
+def test_saved_only_evaluates_the_kept_points_of_an_unfinished_training(tmp_path):
+    curve = _curve()
+    run = tmp_path / "work" / "runs" / "transfer_cube" / "act_tiny_d2_s0"
+    assert curve.saved_points(run, [2, 4, 8]) == []
+    (run / "steps" / "4").mkdir(parents=True)
+    (run / "steps" / "4" / "checkpoint.pt").write_bytes(b"")
+    assert curve.saved_points(run, [2, 4, 8]) == [4]  # 2 not kept yet (or lost), 8 not trained yet
+    (run / "done.json").write_text("{}")
+    assert curve.saved_points(run, [2, 4, 8]) == [4, 8]
+    # nothing kept: --saved-only trains nothing and writes a summary without rows
+    argv = ["--smoke", "--saved-only", "--tasks", "transfer_cube", "--work", str(tmp_path / "w2"),
+            "--out", str(tmp_path / "out")]
+    assert curve.main(argv) == 0
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["rows"] == []
+    assert not (tmp_path / "w2").exists()
