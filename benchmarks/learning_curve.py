@@ -173,6 +173,8 @@ def plot(summary: dict, out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sril_trl.evaluation.table1 import PAPER_TABLE_I
+
     for task in dict.fromkeys(r["task"] for r in summary["rows"]):
         fig, ax = plt.subplots(figsize=(5, 3.5))
         rows = [r for r in summary["rows"] if r["task"] == task]
@@ -182,7 +184,13 @@ def plot(summary: dict, out: Path) -> None:
                         yerr=[[100 * (r["success_rate"] - r["success_ci95"][0]) for r in line],
                               [100 * (r["success_ci95"][1] - r["success_rate"]) for r in line]],
                         label=f"{key[0]}, {key[1]} demos")
+        paper = PAPER_TABLE_I.get(task, {}).get("act_te")
+        if paper:  # the paper's ACT (its final stage's success), the level issue 29 asks for
+            ax.axhline(100 * paper[1], color="gray", ls="--", lw=1, label="the paper's ACT")
         ax.set(xscale="log", xlabel="training steps", ylabel="ACT (TE) success (%)", ylim=(0, 100), title=task)
+        steps = sorted({r["step"] for r in rows})
+        ax.set_xticks(steps, [f"{s / 1000:g}k" if s >= 1000 else str(s) for s in steps])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / f"{task}.png", dpi=120)
