@@ -153,8 +153,24 @@ def test_stride_downsample_kept_indices_and_layout():
     assert torch.allclose(kept["action_qvel"][1:], expected)
     assert torch.equal(kept["observation", "last_action"][1:], first["action"][[0, 3, 6]])
     assert StrideDownsample(1).indices(first).tolist() == list(range(10))
-    with pytest.raises(ValueError, match=r"stride must be an integer >= 1, got 0"):
+    with pytest.raises(ValueError, match=r"stride must be a number >= 1, got 0"):
         StrideDownsample(0)
+    with pytest.raises(ValueError, match=r"stride must be a number >= 1, got 0.5"):
+        StrideDownsample(0.5)
+
+
+def test_fractional_stride_alternates_the_two_integer_gaps():
+    episode = synthetic_dataset([21])
+    # 0, 2.5, 5, 7.5, ... rounded half up; the last step is kept as for every stride
+    assert StrideDownsample(2.5).indices(episode).tolist() == [0, 3, 5, 8, 10, 13, 15, 18, 20]
+    assert StrideDownsample(2.0).indices(episode).tolist() == StrideDownsample(2).indices(episode).tolist()
+    assert StrideDownsample(2.0).params()["stride"] == 2 and isinstance(StrideDownsample(2.0).stride, int)
+    summary = StrideDownsample(2.5).summary(synthetic_dataset([200, 301]))
+    assert abs(summary["kept_ratio"] - 1 / 2.5) < 0.01
+    assert make_accelerator("stride2.5").params()["stride"] == 2.5
+    assert make_accelerator("idle+stride2.5").params()["stages"][1]["stride"] == 2.5
+    with pytest.raises(ValueError, match=r"unknown demo acceleration 'stride0.5'"):
+        make_accelerator("stride0.5")
 
 
 def test_spam_is_an_episode_downsample_with_the_same_indices():

@@ -2,7 +2,7 @@
 
 Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
 ``"spamP"`` (SPAM with its ``fm`` solved so that it keeps ~P% of the steps, e.g. ``"spam33"``), ``"strideN"``
-(every N-th target, e.g. ``"stride3"``), ``"phaseP-C"`` (stride P in precise phases and C in
+(every N-th target, e.g. ``"stride3"``; fractional, ``"stride2.5"``, alternates gaps of 2 and 3), ``"phaseP-C"`` (stride P in precise phases and C in
 casual ones, labelled by SPAM's intention, :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase``
 parameters; e.g. ``"phase2-4"``), ``"entropy"`` (entropy-guided, in the manner of
 DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos; ``"entropyP-C"``: its precise and casual
@@ -25,7 +25,7 @@ Examples:
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), 'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), 'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -92,9 +92,10 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     match = re.fullmatch(r"spam(\d+)", method)
     if match and 1 <= int(match.group(1)) <= 99:  # SPAM at a chosen compression: spam33 keeps ~33% of the steps
         return SPAMDownsample(**{**(spam or {}), "kept_fraction": int(match.group(1)) / 100})
-    match = re.fullmatch(r"stride(\d+)", method)
-    if match and int(match.group(1)) >= 1:
-        return StrideDownsample(int(match.group(1)))
+    match = re.fullmatch(r"stride(\d+(?:\.\d+)?)", method)
+    if match and float(match.group(1)) >= 1:  # stride2.5: the steps nearest to 0, 2.5, 5, ...
+        stride = float(match.group(1))
+        return StrideDownsample(int(stride) if stride.is_integer() else stride)
     match = re.fullmatch(r"phase(\d+)-(\d+)", method)
     if match and min(int(match.group(1)), int(match.group(2))) >= 1:
         from sril_trl.transforms.phase import PhaseDownsample
@@ -111,7 +112,7 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
 
 
-_EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1), "
+_EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), "
              "'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
 
 

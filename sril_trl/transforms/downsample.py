@@ -294,19 +294,26 @@ class StrideDownsample(EpisodeDownsample):
     """Keep every ``stride``-th step of each demonstration (and its last step): a uniform ``stride`` x
     acceleration, the simplest baseline of SPAM and entropy-guided acceleration.
 
+    A fractional ``stride`` (e.g. ``2.5``, ``sril downsample --method stride2.5``) keeps the steps nearest to
+    ``0, stride, 2 * stride, ...`` (halves rounded up), so the gaps alternate between the two integers around it
+    and the episode is ``stride`` x faster on average: the speeds between stride 2 and stride 3.
+
     Examples:
         >>> from sril_trl.data.synthetic import synthetic_episode
         >>> StrideDownsample(4).indices(synthetic_episode(10)).tolist()
         [0, 4, 8, 9]
+        >>> StrideDownsample(2.5).indices(synthetic_episode(12)).tolist()
+        [0, 3, 5, 8, 10, 11]
     """
 
     method = "stride"
 
-    def __init__(self, stride: int = 3, fd: float = 50.0, **kwargs) -> None:
+    def __init__(self, stride: float = 3, fd: float = 50.0, **kwargs) -> None:
         super().__init__(fd, **kwargs)
-        if isinstance(stride, bool) or int(stride) != stride or stride < 1:
-            raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
-        self.stride = int(stride)
+        if isinstance(stride, bool) or not isinstance(stride, (int, float)) or not (
+                np.isfinite(stride) and stride >= 1):
+            raise ValueError(f"stride must be a number >= 1, got {stride!r}")
+        self.stride = int(stride) if float(stride).is_integer() else float(stride)
 
     def params(self) -> dict[str, Any]:
         return {**super().params(), "stride": self.stride}
@@ -315,7 +322,16 @@ class StrideDownsample(EpisodeDownsample):
         return f"{type(self).__name__}(stride={self.stride}, fd={self.fd})"
 
     def kept_indices(self, data, episodes):
-        return [kept_indices_from_stride(np.full(ep.length, self.stride)) for ep in episodes]
+        if isinstance(self.stride, int):
+            return [kept_indices_from_stride(np.full(ep.length, self.stride)) for ep in episodes]
+        return [_fractional_stride_indices(ep.length, self.stride) for ep in episodes]
+
+
+def _fractional_stride_indices(length: int, stride: float) -> np.ndarray:
+    # the steps nearest to i * stride (halves up; the epsilon keeps 7.5 from rounding to 7 in floating point)
+    kept = np.unique(np.floor(np.arange(0, length, stride) + 0.5 + 1e-9).astype(np.int64))
+    kept = kept[kept < length]
+    return kept if kept.size == 0 or kept[-1] == length - 1 else np.append(kept, length - 1)
 
 
 # ---------------------------------------------------------------------- helpers
