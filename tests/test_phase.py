@@ -91,6 +91,14 @@ def test_by_name_replay_buffer_and_chain():
         data[data["episode"] == 0]).tolist()  # no pauses: the idle stage keeps every step
 
 
+def test_the_quantile_in_the_name():
+    phase = make_accelerator("phase2-6q25")
+    assert (phase.precise_speed, phase.casual_speed, phase.quantile) == (2, 6, 0.25)
+    assert make_accelerator("phase2-6q25", phase={"quantile": 0.4}).quantile == 0.25  # the name wins
+    ep = phased_episode(SPEEDS)
+    assert phase.indices(ep).tolist() == reference_indices(SPEEDS, 2, 6, 0.25)
+
+
 def test_downsample_dataset_records_the_method(tmp_path):
     data = torch.cat([phased_episode(SPEEDS, episode=0), phased_episode(SPEEDS, episode=1, seed=1)], 0)
     save_demos(data, tmp_path / "raw", {"task": "transfer_cube"})
@@ -118,6 +126,6 @@ def test_bad_parameters(kwargs, message):
 
 
 def test_bad_names():
-    for name in ("phase0-4", "phase2", "phase2-"):
+    for name in ("phase0-4", "phase2", "phase2-", "phase2-6q0", "phase2-6q100", "phase2-6q"):
         with pytest.raises(ValueError, match=rf"^unknown demo acceleration '{name}'; expected 'spam', 'spamP'"):
             make_accelerator(name)

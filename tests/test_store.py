@@ -102,3 +102,18 @@ def test_a_bench_of_other_settings_replaces_the_previous_rows_with_a_warning(cap
         in caplog.text
     assert merge_other_tasks(new, None) is new
     assert merge_other_tasks(new, _summary("bench --tasks c", ["c"], steps=10000)) is new  # the same tasks: replaced
+
+
+def test_a_setting_added_since_the_previous_summary_counts_as_its_default():
+    from sril_trl.evaluation.bench import BenchConfig, _config_defaults
+    from sril_trl.evaluation.store import merge_other_tasks, run_summary
+
+    defaults = _config_defaults()
+    assert defaults["calibrate_episodes"] == 20 and defaults["spam"] == {} and defaults["max_steps"] is None
+    new = run_summary("bench --tasks b", BenchConfig(name="x", tasks=["b"]), [{"task": "b"}])
+    old_config = {k: v for k, v in new["config"].items() if k != "calibrate_episodes"}  # written before it existed
+    old = {"command": "bench --tasks a", "config": {**old_config, "tasks": ["a"]}, "rows": [{"task": "a"}]}
+    assert [r["task"] for r in merge_other_tasks(new, old, defaults=defaults)["rows"]] == ["a", "b"]
+    # the added setting at another value than its default: other settings, the old rows go
+    changed = {**new, "config": {**new["config"], "calibrate_episodes": 40}}
+    assert merge_other_tasks(changed, old, defaults=defaults) is changed

@@ -81,8 +81,9 @@ def register(subparsers) -> None:
     parser.add_argument("--out", required=True, type=Path, help="output dataset directory")
     parser.add_argument("--method", default="spam",
                         help="spam, spamP (SPAM with f_m solved to keep ~P%% of the steps, e.g. spam33), strideN "
-                        "(e.g. stride3; stride2.5 alternates gaps of 2 and 3), phaseP-C (stride P in precise phases, C in casual ones, e.g. "
-                        "phase2-4), entropy or entropyP-C (its precise and casual strides, e.g. entropy2-6), "
+                        "(e.g. stride3; stride2.5 alternates gaps of 3 and 2), phaseP-C (stride P in precise phases, C "
+                        "in casual ones, e.g. phase2-4; phase2-6q25: 25%% of the steps precise), entropy or "
+                        "entropyP-C (its precise and casual strides, e.g. entropy2-6), "
                         "idle (pause removal) or stages joined by + "
                         "(idle+stride3: pauses removed, then every 3rd remaining step) (default: %(default)s)")
     parser.add_argument("--proxy", default=None, help="entropy: ACT run dir trained on the raw demos")

@@ -2,11 +2,12 @@
 
 Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, with ``spam`` parameters),
 ``"spamP"`` (SPAM with its ``fm`` solved so that it keeps ~P% of the steps, e.g. ``"spam33"``), ``"strideN"``
-(every N-th target, e.g. ``"stride3"``; fractional, ``"stride2.5"``, alternates gaps of 2 and 3), ``"phaseP-C"`` (stride P in precise phases and C in
-casual ones, labelled by SPAM's intention, :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase``
-parameters; e.g. ``"phase2-4"``), ``"entropy"`` (entropy-guided, in the manner of
-DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos; ``"entropyP-C"``: its precise and casual
-strides P and C, e.g. ``"entropy2-6"``), ``"idle"`` (pause removal,
+(every N-th target, e.g. ``"stride3"``; a fractional one, ``"stride2.5"``, alternates gaps of 3 and 2),
+``"phaseP-C"`` (stride P in precise phases and C in casual ones, labelled by SPAM's intention,
+:class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase`` parameters; e.g. ``"phase2-4"``;
+``"phase2-6q25"``: the quietest 25% of each episode's steps precise), ``"entropy"`` (entropy-guided, in the
+manner of DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos; ``"entropyP-C"``: its precise
+and casual strides P and C, e.g. ``"entropy2-6"``), ``"idle"`` (pause removal,
 :class:`~sril_trl.transforms.idle.IdleRemoval`, with ``idle`` parameters), and stages joined by ``+``
 (``"idle+stride3"``: pauses removed first, then every third remaining step,
 :class:`~sril_trl.transforms.idle.ChainDownsample`). :func:`downsample_dataset` writes the
@@ -25,7 +26,7 @@ Examples:
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), 'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), 'phaseP-C' or 'phaseP-CqQ' (P, C >= 1; Q in 1..99: % of steps precise), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -96,11 +97,13 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     if match and float(match.group(1)) >= 1:  # stride2.5: the steps nearest to 0, 2.5, 5, ...
         stride = float(match.group(1))
         return StrideDownsample(int(stride) if stride.is_integer() else stride)
-    match = re.fullmatch(r"phase(\d+)-(\d+)", method)
-    if match and min(int(match.group(1)), int(match.group(2))) >= 1:
+    match = re.fullmatch(r"phase(\d+)-(\d+)(?:q(\d+))?", method)
+    if match and min(int(match.group(1)), int(match.group(2))) >= 1 and (
+            match.group(3) is None or 1 <= int(match.group(3)) <= 99):
         from sril_trl.transforms.phase import PhaseDownsample
 
-        return PhaseDownsample(int(match.group(1)), int(match.group(2)), **(phase or {}))
+        quantile = {} if match.group(3) is None else {"quantile": int(match.group(3)) / 100}  # phase2-6q25
+        return PhaseDownsample(int(match.group(1)), int(match.group(2)), **{**(phase or {}), **quantile})
     match = re.fullmatch(r"entropy(?:(\d+)-(\d+))?", method)
     if match and (match.group(1) is None or min(int(match.group(1)), int(match.group(2))) >= 1):
         if proxy is None:
@@ -112,8 +115,9 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
     raise ValueError(f"unknown demo acceleration {method!r}; {_EXPECTED}")
 
 
-_EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), "
-             "'phaseP-C' (P, C >= 1), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
+_EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 "
+             "or 2.5), 'phaseP-C' or 'phaseP-CqQ' (P, C >= 1; Q in 1..99: % of steps precise), 'entropy' or "
+             "'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
 
 
 def downsample_dataset(

@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Sequence
 
@@ -356,9 +356,16 @@ def _run_bench(cfg: BenchConfig, all_gains: list[ServoGains], sril_gains: list[S
                         rows.append(_row(task, variant, seed, method, gains, report, data_gains, cfg.resimulate))
     previous = cfg.out / "summary.json"
     summary = store.merge_other_tasks(run_summary(command, cfg, rows),
-                                      json.loads(previous.read_text()) if previous.is_file() else None)
+                                      json.loads(previous.read_text()) if previous.is_file() else None,
+                                      defaults=_config_defaults())
     write_reports(summary, cfg.out)
     return summary
+
+
+def _config_defaults() -> dict:
+    """Every :class:`BenchConfig` setting's default (what a summary written before the setting existed ran with)."""
+    return {f.name: f.default_factory() if f.default_factory is not MISSING else f.default
+            for f in fields(BenchConfig) if f.default is not MISSING or f.default_factory is not MISSING}
 
 
 def _result_file(cfg: BenchConfig, task: str, variant: str, seed: int, method: str, gains: ServoGains,

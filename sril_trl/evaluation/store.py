@@ -203,12 +203,13 @@ def run_summary(command: str, cfg, rows: list[dict]) -> dict:
 EXECUTION_FIELDS = ("tasks", "workers", "train_jobs", "root", "cache")
 
 
-def merge_other_tasks(summary: dict, previous: dict | None) -> dict:
+def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | None = None) -> dict:
     """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
     are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`), so a bench run one task at a time
     keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all and ``"other_tasks_from"``
     the earlier commands whose rows it keeps. A previous summary of another configuration is replaced, with a
-    warning naming the fields that differ and the tasks whose rows go.
+    warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs lacks
+    (a summary written before the setting existed) counts as its value in ``defaults``.
 
     Examples:
         >>> old = {"command": "bench --tasks a", "config": {"tasks": ["a"], "steps": 3}, "rows": [{"task": "a"}]}
@@ -216,6 +217,9 @@ def merge_other_tasks(summary: dict, previous: dict | None) -> dict:
         >>> merged = merge_other_tasks(new, old)
         >>> [r["task"] for r in merged["rows"]], merged["config"]["tasks"], merged["other_tasks_from"]
         (['a', 'b'], ['a', 'b'], [{'command': 'bench --tasks a', 'tasks': ['a']}])
+        >>> newer = {**new, "config": {**new["config"], "phase": {}}}  # a setting added since ``old``
+        >>> [r["task"] for r in merge_other_tasks(newer, old, defaults={"phase": {}})["rows"]]
+        ['a', 'b']
     """
     if not previous or not previous.get("rows"):
         return summary
@@ -224,8 +228,10 @@ def merge_other_tasks(summary: dict, previous: dict | None) -> dict:
     if not kept:
         return summary
     other_tasks = list(dict.fromkeys(r["task"] for r in kept))
-    differ = sorted(k for k in set(summary["config"]) | set(previous.get("config", {}))
-                    if k not in EXECUTION_FIELDS and summary["config"].get(k) != previous.get("config", {}).get(k))
+    defaults = defaults or {}
+    new_config, old_config = summary["config"], previous.get("config", {})
+    differ = sorted(k for k in set(new_config) | set(old_config) if k not in EXECUTION_FIELDS
+                    and new_config.get(k, defaults.get(k)) != old_config.get(k, defaults.get(k)))
     if differ:
         logger.warning("the previous summary.json (tasks %s) was made with other settings (%s): its rows are "
                        "replaced; rerun those tasks with this configuration to keep them", other_tasks,
