@@ -4,7 +4,8 @@ In ``transfer_restore`` the right arm lifts the cube (stage 1), the left fingers
 the left arm holds it alone (stage 3) and drops it into the box (stage 4). The scripted expert closes the left
 gripper over steps 310-330 and opens the right one over 335-350, holding both for a moment in between. This
 script rolls a checkpoint out (every step a policy call and the temporal ensemble, ``act_te``: what
-``sril_act_no_sil`` runs; or ``--variant sril`` with the checkpoint's calibration), records every control
+``sril_act_no_sil`` runs; SRIL's offloading executor is not probed, as its rollouts hold one entry per policy
+call, not per control step), records every control
 step's stage, gripper commands and positions, gripper forces (``eeft``) and the cube's pose, and classifies
 each episode by its furthest stage and, for those stuck at the hand-over (furthest stage 2), by what the
 grippers did after the left first touched the cube:
@@ -146,11 +147,11 @@ def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray, qpos: np
     return out
 
 
-def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offload: dict):
+def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offload: dict | None = None):
     from sril_trl import keys
     from sril_trl.evaluation.rollout import make_eval_env
 
-    env = make_eval_env(policy, task, variant, max_steps=max_steps, gains=gains, **offload)
+    env = make_eval_env(policy, task, variant, max_steps=max_steps, gains=gains, **(offload or {}))
     env.set_seed(seed)
     with torch.no_grad():
         td = env.rollout(env.base_env.max_steps, policy=policy, break_when_any_done=True)
@@ -283,12 +284,10 @@ def restore_plot(reports: list[dict], out: Path) -> None:
 
 def main(argv=None) -> int:
     from sril_trl.envs.control import parse_gains
-    from sril_trl.evaluation.calibrate import with_calibration
     from sril_trl.modules import load_policy
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", type=Path, default=None, help="a transfer_restore checkpoint (none: the scripted expert)")
-    p.add_argument("--variant", default="act_te", choices=["act_te", "sril"])
     p.add_argument("--gains", default=None, help="servos (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=200_000, help="first seed (validation seeds by default)")
@@ -312,12 +311,11 @@ def main(argv=None) -> int:
     else:
         policy = load_policy(args.run, task=task).eval()
         gains = parse_gains(args.gains) if args.gains else None
-        offload = with_calibration({}, args.run, task, gains or policy.gains) if args.variant == "sril" else {}
-        episodes = [{"seed": args.seed + i, **rollout(policy, task, args.variant, args.seed + i, gains,
-                                                      args.max_steps, offload)} for i in range(args.episodes)]
+        episodes = [{"seed": args.seed + i, **rollout(policy, task, "act_te", args.seed + i, gains, args.max_steps)}
+                    for i in range(args.episodes)]
     counts = Counter(e["class"] for e in episodes)
     timing = {k: [e[k] for e in episodes if k in e] for k in ("touch_to_held", "close_to_open")}
-    report = {"run": str(args.run), "variant": args.variant, "gains": args.gains, "episodes": episodes,
+    report = {"run": str(args.run), "variant": "act_te", "gains": args.gains, "episodes": episodes,
               "classes": dict(counts.most_common()),
               "timing_median": {k: float(np.median(v)) if v else None for k, v in timing.items()}}
     sys.stdout.write(json.dumps({k: report[k] for k in ("run", "variant", "gains", "classes", "timing_median")},
