@@ -147,7 +147,8 @@ def classify(stage: np.ndarray, action: np.ndarray, cube_z: np.ndarray, qpos: np
     return out
 
 
-def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offload: dict | None = None):
+def traced_rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offload: dict | None = None):
+    """One seeded episode of ``policy``: (stage [T], executed command [T, 14], the rollout tensordict)."""
     from sril_trl import keys
     from sril_trl.evaluation.rollout import make_eval_env
 
@@ -158,6 +159,11 @@ def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offloa
     env.close()
     stage = td["next", keys.STAGE].reshape(-1).numpy()
     action = td["next", keys.LAST_ACTION].reshape(len(stage), -1).numpy()  # the command executed at each step
+    return stage, action, td
+
+
+def rollout(policy, task: str, variant: str, seed: int, gains, max_steps, offload: dict | None = None):
+    stage, action, td = traced_rollout(policy, task, variant, seed, gains, max_steps, offload)
     env_state = td["next", "observation", "env_state"].numpy()
     return classify(stage, action, env_state[:, 2], td["next", "observation", "qpos"].numpy(),
                     td["next", "observation", "eeft"].numpy(), env_state)
@@ -282,12 +288,10 @@ def restore_plot(reports: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> int:
-    from sril_trl.envs.control import parse_gains
-    from sril_trl.modules import load_policy
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", type=Path, default=None, help="a transfer_restore checkpoint (none: the scripted expert)")
+def probe_parser(description: str, run_help: str) -> argparse.ArgumentParser:
+    """The probes' shared flags: a checkpoint's rollouts on validation seeds, or ``--table`` of saved reports."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--run", type=Path, default=None, help=run_help)
     p.add_argument("--gains", default=None, help="servos (default: the checkpoint's)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=200_000, help="first seed (validation seeds by default)")
@@ -295,6 +299,22 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--table", nargs="+", type=Path, default=None, metavar="JSON",
                    help="print the markdown table of these probe reports and exit")
+    return p
+
+
+def save_report(report: dict, shown: tuple[str, ...], path: Path | None) -> None:
+    """Print ``report``'s ``shown`` entries; write the whole report to ``path`` (a JSON file) when given."""
+    sys.stdout.write(json.dumps({k: report[k] for k in shown}, indent=1) + "\n")
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=1))
+
+
+def main(argv=None) -> int:
+    from sril_trl.envs.control import parse_gains
+    from sril_trl.modules import load_policy
+
+    p = probe_parser(__doc__.splitlines()[0], "a transfer_restore checkpoint (none: the scripted expert)")
     p.add_argument("--restore", action="store_true", help="with --table: the restore phase's table")
     p.add_argument("--plot", type=Path, default=None, help="with --table: a PNG of the release offsets")
     args = p.parse_args(argv)
@@ -318,11 +338,7 @@ def main(argv=None) -> int:
     report = {"run": str(args.run), "variant": "act_te", "gains": args.gains, "episodes": episodes,
               "classes": dict(counts.most_common()),
               "timing_median": {k: float(np.median(v)) if v else None for k, v in timing.items()}}
-    sys.stdout.write(json.dumps({k: report[k] for k in ("run", "variant", "gains", "classes", "timing_median")},
-                                indent=1) + "\n")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1))
+    save_report(report, ("run", "variant", "gains", "classes", "timing_median"), args.json)
     return 0
 
 

@@ -32,6 +32,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import handover_probe  # noqa: E402
+
 LEFT = 6  # the left gripper dim of the 14-dim command (0 closed, 1 open)
 RED, BLUE = slice(0, 3), slice(7, 10)  # the cubes' positions in env_state
 CUBE_HALF = 0.02
@@ -70,17 +73,8 @@ def classify(stage: np.ndarray, action: np.ndarray, env_state: np.ndarray) -> di
 
 
 def rollout(policy, seed: int, gains, max_steps, m: float | None = None) -> dict:
-    from sril_trl import keys
-    from sril_trl.evaluation.rollout import make_eval_env
-
-    env = make_eval_env(policy, "bimanual_stack", "act_te", max_steps=max_steps, gains=gains,
-                        **({} if m is None else {"m": m}))
-    env.set_seed(seed)
-    with torch.no_grad():
-        td = env.rollout(env.base_env.max_steps, policy=policy, break_when_any_done=True)
-    env.close()
-    stage = td["next", keys.STAGE].reshape(-1).numpy()
-    action = td["next", keys.LAST_ACTION].reshape(len(stage), -1).numpy()  # the command executed at each step
+    stage, action, td = handover_probe.traced_rollout(policy, "bimanual_stack", "act_te", seed, gains, max_steps,
+                                                      None if m is None else {"m": m})
     return classify(stage, action, td["next", "observation", "env_state"].numpy())
 
 
@@ -110,17 +104,9 @@ def main(argv=None) -> int:
     from sril_trl.envs.control import parse_gains
     from sril_trl.modules import load_policy
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--run", type=Path, default=None, help="a bimanual_stack checkpoint")
-    p.add_argument("--gains", default=None, help="servos (default: the checkpoint's)")
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--seed", type=int, default=200_000, help="first seed (validation seeds by default)")
-    p.add_argument("--max-steps", type=int, default=None)
+    p = handover_probe.probe_parser(__doc__.splitlines()[0], "a bimanual_stack checkpoint")
     p.add_argument("--m", type=float, default=None,
                    help="the ensemble's weight exponent (w_k = exp(-m k), k = 0 newest; default ACT's -0.01)")
-    p.add_argument("--json", type=Path, default=None)
-    p.add_argument("--table", nargs="+", type=Path, default=None, metavar="JSON",
-                   help="print the markdown table of these probe reports and exit")
     args = p.parse_args(argv)
     if args.table:
         sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
@@ -135,10 +121,7 @@ def main(argv=None) -> int:
                 for i in range(args.episodes)]
     report = {"run": str(args.run), "variant": "act_te", "gains": args.gains, "m": args.m, "episodes": episodes,
               "classes": dict(Counter(e["class"] for e in episodes).most_common())}
-    sys.stdout.write(json.dumps({k: report[k] for k in ("run", "variant", "gains", "classes")}, indent=1) + "\n")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1))
+    handover_probe.save_report(report, ("run", "variant", "gains", "m", "classes"), args.json)
     return 0
 
 
