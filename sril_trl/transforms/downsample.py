@@ -39,6 +39,7 @@ Examples:
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -310,7 +311,7 @@ class StrideDownsample(EpisodeDownsample):
 
     def __init__(self, stride: float = 3, fd: float = 50.0, **kwargs) -> None:
         super().__init__(fd, **kwargs)
-        if isinstance(stride, bool) or not isinstance(stride, (int, float)) or not (
+        if isinstance(stride, bool) or not isinstance(stride, numbers.Real) or not (
                 np.isfinite(stride) and stride >= 1):
             raise ValueError(f"stride must be a number >= 1, got {stride!r}")
         self.stride = int(stride) if float(stride).is_integer() else float(stride)
@@ -328,7 +329,7 @@ class StrideDownsample(EpisodeDownsample):
 
 
 def _fractional_stride_indices(length: int, stride: float) -> np.ndarray:
-    # the steps nearest to i * stride (halves up; the epsilon keeps 7.5 from rounding to 7 in floating point)
+    # the steps nearest to i * stride, halves up (the epsilon: 5 * 2.3 arrives as 11.4999... and must give 12)
     kept = np.unique(np.floor(np.arange(0, length, stride) + 0.5 + 1e-9).astype(np.int64))
     kept = kept[kept < length]
     return kept if kept.size == 0 or kept[-1] == length - 1 else np.append(kept, length - 1)
