@@ -168,6 +168,7 @@ def evaluate_row(args, run: Path, variant: str, max_steps: int, gains) -> dict:
     from sril_trl.evaluation import store
     from sril_trl.evaluation.api import evaluate
     from sril_trl.evaluation.calibrate import calibrate, load_calibration, with_calibration
+    from sril_trl.distributed import fingerprint
     from sril_trl.modules import load_policy
 
     cfg = args.cfg
@@ -175,10 +176,10 @@ def evaluate_row(args, run: Path, variant: str, max_steps: int, gains) -> dict:
     settings = store.eval_settings(run, task=args.task, episodes=cfg["episodes"], eval_seed=100_000,
                                    max_steps=max_steps, gains=gains, mode=variant, offload={},
                                    calibration=variant == "sril")
-    cached = store.cached_report(result, settings, stale="evaluate")
+    policy = load_policy(run, task=args.task)
+    cached = store.cached_report(result, settings, stale="evaluate", weights=fingerprint(policy))
     if cached is not None:
         return cached
-    policy = load_policy(run, task=args.task)
     offload = {}
     if variant == "sril":
         if load_calibration(run, args.task, gains) is None:

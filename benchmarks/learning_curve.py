@@ -111,6 +111,7 @@ def point_run(run: Path, step: int, last: int) -> Path:
 
 
 def evaluate_point(args, task: str, run: Path, name: str) -> dict:
+    from sril_trl.distributed import fingerprint
     from sril_trl.evaluation import store
     from sril_trl.evaluation.api import evaluate
     from sril_trl.modules import load_policy
@@ -119,10 +120,11 @@ def evaluate_point(args, task: str, run: Path, name: str) -> dict:
     settings = store.eval_settings(run, task=task, episodes=args.episodes, eval_seed=VALIDATION_SEED,
                                    max_steps=args.max_steps, gains=None, mode="act_te", offload={},
                                    calibration=False)
-    cached = store.cached_report(result, settings, stale="evaluate")
+    policy = load_policy(run, task=task)
+    cached = store.cached_report(result, settings, stale="evaluate", weights=fingerprint(policy))
     if cached is not None:
         return cached
-    report = evaluate(load_policy(run, task=task), task, "act_te", episodes=args.episodes, seed=VALIDATION_SEED,
+    report = evaluate(policy, task, "act_te", episodes=args.episodes, seed=VALIDATION_SEED,
                       max_steps=args.max_steps, progress=False)
     report["checkpoint"] = str(run)
     store.save_report(result, report, settings)

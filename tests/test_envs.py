@@ -39,7 +39,8 @@ def test_specs(task, obs):
 
 
 def test_parallel_env_batches_two_seeded_envs():
-    env = ParallelEnv(2, functools.partial(make_env, "transfer_cube"), mp_start_method="fork")
+    # spawn, not fork: a forked worker inherits the renderers earlier tests made and aborts collecting them
+    env = ParallelEnv(2, functools.partial(make_env, "transfer_cube"), mp_start_method="spawn")
     try:
         env.set_seed(3)
         td = env.reset()

@@ -158,6 +158,38 @@ def test_bench_reuses_an_evaluation_only_with_its_settings(tmp_path, monkeypatch
     assert json.loads(path.read_text())[SETTINGS_KEY]["episodes"] == 1
 
 
+def test_bench_evaluates_again_when_the_checkpoint_at_its_path_has_other_weights(tmp_path, monkeypatch, caplog):
+    """A cache outlives its checkpoint (results are committed, checkpoints are not): a checkpoint trained again
+    at the same path is reused only when its weights are those the cached evaluation ran."""
+    from sril_trl.distributed import fingerprint
+    from sril_trl.evaluation import api
+    from sril_trl.evaluation.store import WEIGHTS_KEY
+    from sril_trl.modules import load_checkpoint, load_policy, save_checkpoint
+
+    cfg = BenchConfig(name="weights", tasks=["transfer_cube"], variants=["act_te"], train_seeds=[0], demos=2,
+                      episodes=1, max_steps=8, steps=2, batch_size=4, chunk_size=5, d_model=16,
+                      policy={"nheads": 2, "enc_layers": 1}, root=str(tmp_path / "results"),
+                      cache=str(tmp_path / "cache"))
+    path = tmp_path / "results" / "weights" / "evals" / "transfer_cube" / "act_te_s0.json"
+    run = tmp_path / "cache" / "weights" / "runs" / "transfer_cube" / "act_s0"
+    run_bench(cfg)
+    first = json.loads(path.read_text())[WEIGHTS_KEY]
+    assert first == fingerprint(load_policy(run))
+    with monkeypatch.context() as patch:  # the same weights: reused
+        patch.setattr(api, "evaluate", lambda *a, **k: pytest.fail("a cached evaluation was redone"))
+        run_bench(cfg)
+    checkpoint = load_checkpoint(run / "checkpoint.pt")
+    name = next(name for name, _ in load_policy(run).named_parameters())
+    checkpoint["state_dict"][name] = checkpoint["state_dict"][name] + 1.0
+    save_checkpoint(checkpoint, run / "checkpoint.pt")
+    second = fingerprint(load_policy(run))
+    with caplog.at_level("WARNING"):
+        run_bench(cfg)
+    assert f"act_te_s0.json was made with other settings (weights: {first[:12]!r} -> {second[:12]!r}); " \
+           "evaluating it again" in caplog.text
+    assert json.loads(path.read_text())[WEIGHTS_KEY] == second
+
+
 def test_bench_trains_the_diffusion_rows_with_their_own_settings(tmp_path):
     cfg = BenchConfig(name="dp", tasks=["transfer_cube"], train_seeds=[0], demos=2, episodes=1, steps=3,
                       batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},

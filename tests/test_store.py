@@ -117,3 +117,15 @@ def test_a_setting_added_since_the_previous_summary_counts_as_its_default():
     # the added setting at another value than its default: other settings, the old rows go
     changed = {**new, "config": {**new["config"], "calibrate_episodes": 40}}
     assert merge_other_tasks(changed, old, defaults=defaults) is changed
+
+
+def test_a_report_of_other_weights_is_stale_and_one_without_any_is_accepted(tmp_path):
+    path = tmp_path / "evals" / "act_te_s0.json"
+    save_report(path, {"seeds": [100, 101], "episodes": [{}, {}], "weights_sha256": "a" * 64}, settings())
+    assert cached_report(path, settings(), weights="a" * 64)["seeds"] == [100, 101]
+    assert cached_report(path, settings())["seeds"] == [100, 101]  # no checkpoint to compare with
+    with pytest.raises(StaleResultError, match=r"'weights': 'aaaaaaaaaaaa'}, now .*'weights': 'bbbbbbbbbbbb'}\)"):
+        cached_report(path, settings(), weights="b" * 64)
+    assert cached_report(path, settings(), weights="b" * 64, stale="evaluate") is None
+    save_report(path, {"seeds": [100, 101], "episodes": [{}, {}]}, settings())  # written before weights were recorded
+    assert cached_report(path, settings(), weights="b" * 64)["seeds"] == [100, 101]

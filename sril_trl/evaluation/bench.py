@@ -38,7 +38,7 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Sequence
 
-from sril_trl import launcher
+from sril_trl import distributed, launcher
 from sril_trl.data.accelerate import is_entropy
 from sril_trl.envs.control import ServoGains, parse_gains
 from sril_trl.evaluation import store
@@ -293,10 +293,11 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
 
     mode = ROWS[variant][1]
     settings = _settings(cfg, task, variant, run, gains)
-    cached = store.cached_report(result_file, settings, legacy=True, stale="evaluate")
+    policy = load_policy(run, task=task)
+    cached = store.cached_report(result_file, settings, legacy=True, stale="evaluate",
+                                 weights=distributed.fingerprint(policy))
     if cached is not None:
         return cached
-    policy = load_policy(run, task=task)
     report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, gains=gains,
                       max_steps=cfg.max_steps, workers=cfg.workers, **_offload_kwargs(cfg, task, mode, run, gains))
     report["checkpoint"] = str(run)
@@ -404,12 +405,23 @@ def _row_checkpoint(cfg: BenchConfig, task: str, variant: str, seed: int, method
 def _cached_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[tuple[tuple, dict | None]]:
     """Every planned row of ``task`` with its cached evaluation (None: not evaluated yet); a cached evaluation
     made with other settings is refused here, before anything is trained."""
-    out = []
+    out, weights = [], {}
     for row in _planned_rows(cfg, task, all_gains, sril_gains):
         variant, seed, method, gains, data_gains = row
-        settings = _settings(cfg, task, variant, _row_checkpoint(cfg, task, variant, seed, method, data_gains), gains)
-        out.append((row, store.cached_report(_result_file(cfg, task, *row), settings, legacy=True, stale="evaluate")))
+        run = _row_checkpoint(cfg, task, variant, seed, method, data_gains)
+        if run not in weights:
+            weights[run] = _trained_weights(run)
+        out.append((row, store.cached_report(_result_file(cfg, task, *row), _settings(cfg, task, variant, run, gains),
+                                             legacy=True, stale="evaluate", weights=weights[run])))
     return out
+
+
+def _trained_weights(run: Path) -> str | None:
+    """The :func:`~sril_trl.distributed.fingerprint` of a finished training's checkpoint (None: none there,
+    e.g. a fresh clone reading committed results, or a training still running)."""
+    from sril_trl.modules import load_policy
+
+    return distributed.fingerprint(load_policy(run)) if (Path(run) / "done.json").exists() else None
 
 
 def _task_evaluated(cfg: BenchConfig, task: str, all_gains, sril_gains) -> bool:

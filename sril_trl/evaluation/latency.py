@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
+from sril_trl import distributed
 from sril_trl.evaluation import store
 from sril_trl.evaluation.report import MEAN_FIELDS, latency_plot, latency_table, mean_rows  # noqa: F401
 from sril_trl.evaluation.rows import ROWS
@@ -147,23 +148,21 @@ def run_latency_sweep(cfg: LatencySweepConfig, command: str = "") -> dict:
 
 def _run(cfg: LatencySweepConfig, checkpoints, command: str) -> dict:
     from sril_trl.envs.control import parse_gains
+    from sril_trl.modules import load_policy
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     gains = None if cfg.gains is None else parse_gains(cfg.gains)
     rows = []
     for preset, run, tag, seed in checkpoints:
-        policy = None
+        policy = load_policy(run, task=cfg.task)
+        weights = distributed.fingerprint(policy)
         for variant in [v for v in cfg.variants if ROWS[v][0] == preset]:
             for execution in cfg.executions:
                 for delay in cfg.delays:  # d = 0: one file, evaluated under the first execution, reused
                     path = cfg.out / "evals" / cfg.task / f"{result_name(variant, execution, delay, tag)}.json"
                     settings = _settings(cfg, variant, run, gains, execution if delay != 0 else "sync", delay)
-                    report = store.cached_report(path, settings)
+                    report = store.cached_report(path, settings, weights=weights)
                     if report is None:
-                        if policy is None:
-                            from sril_trl.modules import load_policy
-
-                            policy = load_policy(run, task=cfg.task)
                         report = _evaluate(cfg, policy, variant, execution if delay != 0 else "sync", delay,
                                            run, gains, settings)
                         store.save_report(path, report, settings)

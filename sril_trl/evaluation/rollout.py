@@ -171,6 +171,7 @@ def evaluate(
 
     Returns ``{"task", "variant", "offload", "policy", "gains" (the servos run on), "train_data" (the servos of
     the training observations and whether they were recorded or re-simulated, from the checkpoint),
+    "weights_sha256" (:func:`sril_trl.distributed.fingerprint` of the policy's parameters),
     "max_steps" (the step limit, the task's own unless ``max_steps`` is given), "seeds", "episodes":
     [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
@@ -233,6 +234,8 @@ def evaluate(
         "gains": {"name": gains.name, **gains.to_dict()},
         # the servos its training observations come from, and whether recorded or re-simulated on them
         "train_data": getattr(policy, "train_data", None),
+        # which weights ran: a cache at the same checkpoint path is not reused for others (store.cached_report)
+        "weights_sha256": distributed.fingerprint(policy),
         "feedforward": feedforward,
         "max_steps": limit,  # the step limit every episode ran under
         "seeds": [seed, seed + episodes - 1],

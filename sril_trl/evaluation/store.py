@@ -10,7 +10,8 @@ The cache rule (:func:`cached_report`): an evaluation JSON carries the settings 
 (the task's own when none is given: the number, so that a changed task limit is a different setting), servos,
 the offloading rows' SRILOffload kwargs and whether they use the checkpoint's calibration, the sync
 timeline of a delayed sync evaluation); it is reused only when they equal the settings asked for, never
-because it exists. Otherwise the latency sweep stops with a :class:`StaleResultError` naming the file and both
+because it exists, and when the checkpoint now at its path has the weights it ran (``"weights_sha256"``, when
+both are known: a checkpoint trained again, e.g. on another machine, must reproduce them). Otherwise the latency sweep stops with a :class:`StaleResultError` naming the file and both
 settings, and the bench evaluates the row again (logging what differs), overwriting the file. One exception
 keeps committed results readable: a bench evaluation written before the settings were recorded (``legacy=True``,
 the bench's names) has none; it is accepted when what it records itself agrees (its episodes, first seed and
@@ -55,13 +56,15 @@ from sril_trl.files.lock import output_lock
 from sril_trl.errors import UserError
 from sril_trl.transforms.latency import SYNC_TIMELINE
 
-__all__ = ["SETTINGS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report",
+__all__ = ["SETTINGS_KEY", "WEIGHTS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report",
            "differences", "save_report", "results_lock", "run_summary", "write_summary"]
 
 logger = logging.getLogger(__name__)
 
 #: where an evaluation JSON keeps its settings (the name dates from the latency sweep, which recorded them first)
 SETTINGS_KEY = "sweep_settings"
+#: where an evaluation report keeps the fingerprint of the weights it ran (:func:`~sril_trl.evaluation.rollout.evaluate`)
+WEIGHTS_KEY = "weights_sha256"
 
 
 #: each task's step limit while the caches recorded "the task's default" as ``max_steps: None`` (until
@@ -136,12 +139,17 @@ def differences(stored: dict | None, settings: dict) -> str:
     return ", ".join(f"{k}: {show(stored, k)} -> {show(settings, k)}" for k in keys)
 
 
-def cached_report(path: Path, settings: dict, *, legacy: bool = False, stale: str = "raise") -> dict | None:
+def cached_report(path: Path, settings: dict, *, legacy: bool = False, stale: str = "raise",
+                  weights: str | None = None) -> dict | None:
     """The evaluation cached at ``path`` if it was made with ``settings`` (None: not cached yet).
 
     A cached evaluation made with other settings (or, without recorded settings, when ``legacy`` is False or
     what it records disagrees) is never returned: ``stale="raise"`` (the latency sweep) raises, ``"evaluate"``
     (the bench) logs what differs and returns None, so that the caller evaluates it again and overwrites it.
+    ``weights``: the :func:`~sril_trl.distributed.fingerprint` of the checkpoint now at the settings' path (None:
+    not checked, e.g. no checkpoint there); a report that recorded other weights (``"weights_sha256"``: the
+    checkpoint was retrained or replaced since) is stale in the same way. A report that recorded none (written
+    before evaluations recorded it) is accepted.
 
     Raises:
         StaleResultError: it was made with other settings and ``stale`` is ``"raise"``.
@@ -160,6 +168,9 @@ def cached_report(path: Path, settings: dict, *, legacy: bool = False, stale: st
     if stored is None and legacy:
         recorded, wanted = _recorded_facts(report, settings)
         stored, settings = (recorded, wanted) if recorded != wanted else (settings, settings)
+    recorded_weights = report.get(WEIGHTS_KEY)
+    if weights is not None and recorded_weights is not None and recorded_weights != weights:
+        stored, settings = {**(stored or {}), "weights": recorded_weights[:12]}, {**settings, "weights": weights[:12]}
     if stored != settings and stale == "evaluate":
         logger.warning("%s was made with other settings (%s); evaluating it again", path, differences(stored, settings))
         return None
