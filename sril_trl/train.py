@@ -53,6 +53,7 @@ from sril_trl import distributed, keys
 from sril_trl.data.chunks import (ChunkDataset, check_dataset, check_finite, episode_segments, load_source,
                                   split_episodes)
 from sril_trl.data.demos import atomic_write_json, check_task, dataset_fingerprint, write_error
+from sril_trl.versions import software_versions
 from sril_trl.files.lock import output_lock
 from sril_trl.errors import NonFiniteError, WriteError
 from sril_trl.envs.control import ServoGains
@@ -473,7 +474,7 @@ class _TrainingRun:
         data = self.data
         extra = dict(step=self.step_count, best_val=self.best, train_config=self.cfg.to_json(),
                      data_dir=data.data_dir, data_fingerprint=data.fingerprint, gains=data.gains.to_dict(),
-                     train_data=data.train_data)
+                     train_data=data.train_data, software=software_versions())
         if resumable:
             rng = {"sampler": self.gen.get_state(), "torch": torch.get_rng_state()}
             if self.world > 1:

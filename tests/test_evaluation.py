@@ -66,6 +66,12 @@ def test_evaluate_counts_calls_per_variant():
     assert [e["seed"] for e in chunk["episodes"]] == [100_000, 100_001]
     # the same policy, seeds and steps: sril that never offloads executes exactly act_te's actions
     assert never["episodes"][0]["max_stage"] == te["episodes"][0]["max_stage"]
+    # what ran: the weights (a cache is reused for these only) and the simulator's version
+    import mujoco
+
+    from sril_trl.distributed import fingerprint
+
+    assert chunk["weights_sha256"] == fingerprint(policy) and chunk["software"]["mujoco"] == mujoco.__version__
 
 
 def test_evaluate_refuses_a_policy_of_another_task():

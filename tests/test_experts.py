@@ -19,6 +19,7 @@ from sril_trl.data import (
 )
 from sril_trl.data.synthetic import synthetic_dataset
 from sril_trl.envs import run_expert
+from sril_trl.versions import software_versions
 
 
 @pytest.mark.parametrize("task,seed", [("transfer_cube", 0), ("transfer_cube", 11), ("bimanual_insertion", 0)])
@@ -48,6 +49,7 @@ def test_record_reopen_and_resume(tmp_path):
     out = tmp_path / "cube"
     meta = record_demos("transfer_cube", 2, out, seed=5, progress=False)
     assert meta["episodes"] == 2 and meta["seeds"] == [5, 6] and meta["expert_success_rate"] == 1.0
+    assert meta["software"] == software_versions()  # which simulator recorded them
     rb = load_demos(out, batch_size=8)
     data = rb[:]
     assert len(rb) == 800 and data["episode"].unique().tolist() == [0, 1]

@@ -152,6 +152,9 @@ def test_resume_refuses_a_replaced_dataset(dataset, tmp_path, caplog):
     run = tmp_path / "run"
     train(TrainConfig(data=str(dataset), out=str(run), **TINY))
     assert load_checkpoint(run)["data_fingerprint"] == dataset_fingerprint(load_meta(dataset))
+    from sril_trl.versions import software_versions
+
+    assert load_checkpoint(run)["software"] == software_versions()  # the versions that trained it
     # the same content elsewhere resumes
     save_demos(load_episodes(dataset).clone(), tmp_path / "copy", {"task": "transfer_cube"})
     train(TrainConfig(data=str(tmp_path / "copy"), out=str(run), resume=True, **{**TINY, "steps": 3}))

@@ -38,6 +38,7 @@ from sril_trl import keys
 from sril_trl.data.demos import atomic_write_json, save_demos, write_error, write_memmap
 from sril_trl.files.lock import output_lock, remove_orphans
 from sril_trl.errors import WriteError
+from sril_trl.versions import software_versions
 
 __all__ = ["record_demos"]
 
@@ -204,6 +205,7 @@ def _record_episodes(task, episodes, out: Path, partial: Path, state: dict, *, s
         attempts=attempts,
         seeds=kept,
         failed_seeds=[s for s in state["failed_seeds"] if s < kept[-1]],
+        software=software_versions(),  # the simulator's version changes what the expert records
     )
     meta = save_demos(data, out, meta, overwrite=overwrite)
     shutil.rmtree(partial, ignore_errors=True)

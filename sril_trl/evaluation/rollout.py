@@ -32,6 +32,7 @@ from sril_trl.evaluation.metrics import EpisodeResult, aggregate, loop_time
 from sril_trl.evaluation.rows import VARIANTS
 from sril_trl.transforms.latency import MEASURED
 from sril_trl.transforms.offload import SRILOffload, episode_totals
+from sril_trl.versions import software_versions
 
 __all__ = ["VARIANTS", "TimedPolicy", "policy_gains", "make_eval_env", "run_episode", "evaluate",
            "EvaluationError"]
@@ -171,7 +172,8 @@ def evaluate(
 
     Returns ``{"task", "variant", "offload", "policy", "gains" (the servos run on), "train_data" (the servos of
     the training observations and whether they were recorded or re-simulated, from the checkpoint),
-    "weights_sha256" (:func:`sril_trl.distributed.fingerprint` of the policy's parameters),
+    "weights_sha256" (:func:`sril_trl.distributed.fingerprint` of the policy's parameters), "software" (the
+    versions of the simulator and the libraries, :func:`sril_trl.versions.software_versions`),
     "max_steps" (the step limit, the task's own unless ``max_steps`` is given), "seeds", "episodes":
     [per-episode dicts], "summary"}``;
     see :func:`sril_trl.evaluation.metrics.aggregate` for the summary fields. ``video`` saves the first
@@ -236,6 +238,7 @@ def evaluate(
         "train_data": getattr(policy, "train_data", None),
         # which weights ran: a cache at the same checkpoint path is not reused for others (store.cached_report)
         "weights_sha256": distributed.fingerprint(policy),
+        "software": software_versions(),  # the simulator's version changes the episodes
         "feedforward": feedforward,
         "max_steps": limit,  # the step limit every episode ran under
         "seeds": [seed, seed + episodes - 1],

@@ -55,6 +55,7 @@ from sril_trl.data.demos import atomic_write_json
 from sril_trl.files.lock import output_lock
 from sril_trl.errors import UserError
 from sril_trl.transforms.latency import SYNC_TIMELINE
+from sril_trl.versions import software_versions
 
 __all__ = ["SETTINGS_KEY", "WEIGHTS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report",
            "differences", "save_report", "results_lock", "run_summary", "write_summary"]
@@ -200,10 +201,13 @@ def results_lock(*folders) -> Iterator[None]:
 
 
 def run_summary(command: str, cfg, rows: list[dict]) -> dict:
-    """A results summary: the command, the machine, the config dataclass ``cfg`` and the ``rows``."""
+    """A results summary: the command, the machine, the software's versions
+    (:func:`~sril_trl.versions.software_versions`), the config dataclass ``cfg`` and the ``rows``."""
     return {
         "command": command,
-        "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}",
+        "machine": f"{platform.machine()} {platform.system()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+                   f"mujoco {software_versions()['mujoco']}",
+        "software": software_versions(),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "rows": rows,
     }
