@@ -11,9 +11,10 @@ The cache rule (:func:`cached_report`): an evaluation JSON carries the settings 
 the offloading rows' SRILOffload kwargs and whether they use the checkpoint's calibration, the sync
 timeline of a delayed sync evaluation); it is reused only when they equal the settings asked for, never
 because it exists, and when the checkpoint now at its path has the weights it ran (``"weights_sha256"``, when
-both are known: a checkpoint trained again, e.g. on another machine, must reproduce them). Otherwise the latency sweep stops with a :class:`StaleResultError` naming the file and both
-settings, and the bench evaluates the row again (logging what differs), overwriting the file. One exception
-keeps committed results readable: a bench evaluation written before the settings were recorded (``legacy=True``,
+both are known: a checkpoint trained again, e.g. on another machine, must reproduce them). Otherwise the
+latency sweep stops with a :class:`StaleResultError` naming the file and both settings, and the bench
+evaluates the row again (logging what differs), overwriting the file. One exception keeps committed results
+readable: a bench evaluation written before the settings were recorded (``legacy=True``,
 the bench's names) has none; it is accepted when what it records itself agrees (its episodes, first seed and
 servos and step limit; not its checkpoint path, since benches share their baselines' evaluations). A cache that
 recorded the task's default limit as ``None``, or a report without a limit (both from before the limit itself
@@ -57,14 +58,15 @@ from sril_trl.errors import UserError
 from sril_trl.transforms.latency import SYNC_TIMELINE
 from sril_trl.versions import software_versions
 
-__all__ = ["SETTINGS_KEY", "WEIGHTS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings", "cached_report",
-           "differences", "save_report", "results_lock", "run_summary", "write_summary"]
+__all__ = ["SETTINGS_KEY", "WEIGHTS_KEY", "LIMITS_WHEN_NULL", "StaleResultError", "episode_limit", "eval_settings",
+           "cached_report", "differences", "save_report", "results_lock", "run_summary", "write_summary"]
 
 logger = logging.getLogger(__name__)
 
 #: where an evaluation JSON keeps its settings (the name dates from the latency sweep, which recorded them first)
 SETTINGS_KEY = "sweep_settings"
-#: where an evaluation report keeps the fingerprint of the weights it ran (:func:`~sril_trl.evaluation.rollout.evaluate`)
+#: where an evaluation report keeps the fingerprint of the weights it ran
+#: (:func:`~sril_trl.evaluation.rollout.evaluate`)
 WEIGHTS_KEY = "weights_sha256"
 
 
