@@ -7,7 +7,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "sril_trl"
 
 #: each layer may import its own and the ones after it in this list, never one before it
-LAYERS = ["cli", "evaluation", "train", "train_config", "data", "modules", "transforms", "envs"]
+LAYERS = ["cli", "evaluation", "train", "train_setup", "train_config", "data", "modules", "transforms", "envs"]
 #: leaves every layer may import: constants, errors, safe file writes; they import only each other
 LEAVES = {"keys", "errors", "files"}
 

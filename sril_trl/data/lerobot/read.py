@@ -46,6 +46,14 @@ from sril_trl.data.lerobot.layout import (
     _read_task_texts,
     _decode_into,
 )
+from sril_trl.data.lerobot.signals import (
+    add_next_observation,
+    columns_to_steps,
+    derive_signals,
+    fill_absent_signals,
+    import_notes,
+)
+from sril_trl.data.lerobot.timing import check_timestamps, interpolate, needs_resampling, nearest_frames, resample_times
 
 logger = logging.getLogger(__name__)
 
@@ -74,25 +82,6 @@ def _open(path: str | os.PathLike) -> tuple[Path, dict]:
         raise ValueError(f"{root / 'meta' / 'info.json'}: fps must be a positive, finite number of frames per "
                          f"second, got {json.dumps(raw)}")
     return root, info
-
-
-#: a dataset's timestamps and its declared fps agree when the median frame interval is within this fraction of 1/fps
-FPS_RTOL = 0.01
-
-
-def _check_timestamps(root: Path, episode: int, t: np.ndarray, fps: float) -> None:
-    """The frames of ``episode`` must go forward in time, at the rate info.json declares (median interval
-    within :data:`FPS_RTOL`): a wrong ``fps`` is refused, not silently replaced by the timestamps'."""
-    dt = np.diff(t)
-    if not np.all(np.isfinite(t)) or (dt <= 0).any():
-        bad = int(np.nonzero(~np.isfinite(t[1:]) | ~(dt > 0))[0][0]) + 1
-        raise ValueError(f"{root}: episode {episode}'s timestamps do not increase (frame {bad}: {t[bad - 1]:g} s "
-                         f"then {t[bad]:g} s)")
-    median = float(np.median(dt))
-    if abs(median * fps - 1.0) > FPS_RTOL:
-        raise ValueError(f"{root}: episode {episode}'s timestamps are {median:g} s apart ({1.0 / median:.4g} Hz) but "
-                         f"meta/info.json declares fps {fps:g} ({1.0 / fps:g} s); they must agree (fix the fps or "
-                         "the timestamps)")
 
 
 def _recorded_tasks(sidecar: dict | None, texts: list[str]) -> set[str]:
@@ -142,27 +131,6 @@ def _video_file(root: Path, info: dict, row: dict | None, column: str, episode: 
     return path, float(row.get(f"videos/{column}/from_timestamp") or 0.0)
 
 
-def _resample_times(timestamps: np.ndarray) -> np.ndarray:
-    duration = float(timestamps[-1] - timestamps[0])
-    steps = int(math.floor(duration * LEROBOT_FPS + 1e-6)) + 1
-    return timestamps[0] + np.arange(steps) * keys.DT
-
-
-def _interp(times: np.ndarray, source_t: np.ndarray, values: np.ndarray, linear: bool) -> np.ndarray:
-    if linear:
-        flat = values.reshape(len(values), -1).astype(np.float64)
-        outv = np.stack([np.interp(times, source_t, flat[:, j]) for j in range(flat.shape[1])], 1)
-        return outv.reshape(len(times), *values.shape[1:]).astype(values.dtype)
-    return values[_nearest(times, source_t)]
-
-
-def _nearest(times: np.ndarray, source_t: np.ndarray) -> np.ndarray:
-    idx = np.clip(np.searchsorted(source_t, times), 1, len(source_t) - 1)
-    left = source_t[idx - 1]
-    right = source_t[idx]
-    return np.where(times - left <= right - times, idx - 1, idx)
-
-
 def _plan(path, *, task, resample, force_task=False):
     """Everything but the pixels: (root, non-image step tensordict, meta, image plan)."""
     root, info = _open(path)
@@ -178,7 +146,7 @@ def _plan(path, *, task, resample, force_task=False):
 
     env_state_dim = get_task(task).env_state_dim
     fps = float(info["fps"])
-    resampling = _needs_resampling(root, fps, resample)
+    resampling = needs_resampling(root, fps, resample)
     cols = _read_columns(root, features, sidecar)
     _check_columns(root, cols, features, task, env_state_dim)
     if "timestamp" not in cols:
@@ -226,14 +194,6 @@ def _resolve_task(root: Path, task: str | None, recorded: set[str], force_task: 
     if not task:
         raise ValueError(f"{root} does not say which sril task it holds; pass task= (--task), e.g. transfer_cube")
     return task
-
-
-def _needs_resampling(root: Path, fps: float, resample: bool) -> bool:
-    """Whether the dataset's rate differs from the library's; refused unless ``resample``."""
-    if abs(fps - LEROBOT_FPS) > 1e-6 and not resample:
-        raise ValueError(f"{root} is recorded at {fps:g} Hz but sril_trl runs at {LEROBOT_FPS} Hz (keys.DT = "
-                         f"{keys.DT} s); pass resample=True (--resample) to resample it to {LEROBOT_FPS} Hz")
-    return abs(fps - LEROBOT_FPS) > 1e-6
 
 
 def _read_columns(root: Path, features: dict, sidecar: dict | None) -> dict[str, np.ndarray]:
@@ -305,18 +265,18 @@ def _read_episodes(root: Path, info: dict, rows: dict[int, dict], cols: dict[str
             raise ValueError(f"{root}: episode {int(episode)} has {len(sel)} frame(s); at least 2 are needed")
         out.source_lengths.append(len(sel))
         t_src = cols["timestamp"][sel].reshape(-1).astype(np.float64)
-        _check_timestamps(root, int(episode), t_src, fps)
+        check_timestamps(root, int(episode), t_src, fps)
         values = {c: cols[c][sel] for c in ("observation.state", "action", *extra)}
-        times = _resample_times(t_src) if resampling else t_src
+        times = resample_times(t_src) if resampling else t_src
         if resampling:
-            values = {c: _interp(times, t_src, v, v.dtype.kind == "f") for c, v in values.items()}
+            values = {c: interpolate(times, t_src, v, v.dtype.kind == "f") for c, v in values.items()}
         n = len(times)
-        td = _columns_to_steps(values, n, sidecar)
-        _derive_signals(td, int(episode), keys.DT if resampling else 1.0 / fps, out.derived)
-        _fill_absent_signals(td, env_state_dim, sidecar, out.missing)
-        _add_next_observation(td, sidecar, len(out.steps))
+        td = columns_to_steps(values, n, sidecar)
+        derive_signals(td, int(episode), keys.DT if resampling else 1.0 / fps, out.derived)
+        fill_absent_signals(td, env_state_dim, sidecar, out.missing)
+        add_next_observation(td, sidecar, len(out.steps))
         # images: for each output step, the source frame's time in its video file
-        src_index = _nearest(times, t_src) if resampling else np.arange(n)
+        src_index = nearest_frames(times, t_src) if resampling else np.arange(n)
         plan = {}
         for column in video_columns:
             file, offset = _video_file(root, info, rows.get(int(episode)), column, int(episode))
@@ -327,77 +287,6 @@ def _read_episodes(root: Path, info: dict, rows: dict[int, dict], cols: dict[str
     if not out.steps:
         raise ValueError(f"{root} holds no frames")
     return out
-
-
-def _columns_to_steps(values: dict[str, np.ndarray], n: int, sidecar: dict | None) -> TensorDict:
-    """One episode's columns as ``n`` steps under our keys (an export's keys and shapes from its sidecar)."""
-    td = TensorDict({}, batch_size=[n])
-    for c, v in values.items():
-        key = tuple(sidecar["columns"][c]["key"]) if sidecar and c in sidecar["columns"] else _key_of(c)
-        tensor = torch.from_numpy(np.ascontiguousarray(v))
-        if sidecar and c in sidecar["columns"]:
-            tensor = tensor.reshape(n, *sidecar["columns"][c]["shape"])
-        elif key[0] == "next" and tensor.ndim == 1:
-            tensor = tensor.unsqueeze(-1)
-        td.set(key, tensor)
-    return td
-
-
-def _derive_signals(td: TensorDict, episode: int, dt: float, derived: set[str]) -> None:
-    """Add the episode and step indices and, from qpos and action, the velocities and last action the
-    episode lacks (steps ``dt`` apart); record the derived ones in ``derived``."""
-    n = td.shape[0]
-    qpos, act = td.get(keys.QPOS), td.get("action")
-    if keys.EPISODE not in td.keys():
-        td.set(keys.EPISODE, torch.full((n,), episode, dtype=torch.int64))
-    if "step" not in td.keys():
-        td.set("step", torch.arange(n))
-    if keys.QVEL not in td.keys(include_nested=True):
-        td.set(keys.QVEL, torch.cat([torch.zeros(1, keys.ACTION_DIM), torch.diff(qpos, dim=0) / dt], 0))
-        derived.add("qvel")
-    if keys.LAST_ACTION not in td.keys(include_nested=True):
-        td.set(keys.LAST_ACTION, torch.cat([qpos[:1], act[:-1]], 0))
-        derived.add("last_action")
-    if keys.ACTION_QVEL not in td.keys():
-        td.set(keys.ACTION_QVEL, (act - td.get(keys.LAST_ACTION)) / dt)
-        derived.add("action_qvel")
-
-
-def _fill_absent_signals(td: TensorDict, env_state_dim: int, sidecar: dict | None, missing: set[str]) -> None:
-    """Zeros for the gripper torques and object state the episode lacks (recorded in ``missing``), done
-    flags as ACT files have them (done on the last step) unless an export carried its own, zero rewards."""
-    n = td.shape[0]
-    if keys.EEFT not in td.keys(include_nested=True):
-        td.set(keys.EEFT, torch.zeros(n, 2))
-        missing.add("eeft")
-    if keys.ENV_STATE not in td.keys(include_nested=True):
-        td.set(keys.ENV_STATE, torch.zeros(n, env_state_dim))
-        missing.add("env_state")
-    if not sidecar or not any(sidecar["columns"][c]["key"][0] == "done" for c in sidecar["columns"]):
-        done = torch.zeros(n, 1, dtype=torch.bool)
-        next_done = done.clone()
-        next_done[-1] = True
-        for key, value in (("done", done), ("terminated", done.clone()), ("truncated", done.clone()),
-                           (("next", "done"), next_done), (("next", "terminated"), torch.zeros_like(next_done)),
-                           (("next", "truncated"), next_done.clone())):
-            if key not in td.keys(include_nested=True):
-                td.set(key, value)
-    if ("next", "reward") not in td.keys(include_nested=True):
-        td.set(("next", "reward"), torch.zeros(n, 1))
-
-
-def _add_next_observation(td: TensorDict, sidecar: dict | None, index: int) -> None:
-    """The ``next`` observations the episode lacks: the following step's, after the last step the value an
-    export recorded (the ``index``-th episode's in the sidecar's ``final``), else the last one repeated."""
-    obs = td.get(keys.OBSERVATION_KEY)
-    for key in _leaves(obs):
-        full = ("next", keys.OBSERVATION_KEY, *key)
-        if full in td.keys(include_nested=True):
-            continue
-        final = (sidecar or {}).get("final", {}).get(".".join((keys.OBSERVATION_KEY, *key)))
-        value = obs.get(key)
-        last = torch.tensor(final[index], dtype=value.dtype)[None] if final is not None else value[-1:]
-        td.set(full, torch.cat([value[1:], last], 0))
 
 
 def _video_shapes(root: Path, features: dict, video_columns: list[str]) -> dict[str, tuple[int, int]]:
@@ -444,29 +333,10 @@ def _import_meta(root: Path, info: dict, source_meta: dict, episodes: _Episodes,
         meta["image_size"] = list(next(iter(shapes.values())))
     if recorded and task not in recorded:
         meta["lerobot"]["recorded_task"] = " / ".join(sorted(recorded))
-    notes = _import_notes(missing, derived, task=task, recorded=recorded, fps=fps, resampling=resampling)
+    notes = import_notes(missing, derived, task=task, recorded=recorded, fps=fps, resampling=resampling)
     if notes:
         meta["lerobot"]["notes"] = notes
     return meta
-
-
-def _import_notes(missing: set[str], derived: set[str], *, task: str, recorded: set[str], fps: float,
-                  resampling: bool) -> list[str]:
-    """What a user of the imported dataset should know: the signals filled or derived, a resampling, a
-    forced task."""
-    notes = []
-    if "eeft" in missing:
-        notes.append("eeft (gripper torques) is absent: zeros; SPAM's min-max normalization maps the constant "
-                     "dims to 0, so SPAM runs on the joint velocities alone")
-    if "env_state" in missing:
-        notes.append("env_state (object poses) is unknown: zeros; state policies need it, pixel policies do not")
-    if derived:
-        notes.append(f"derived at {LEROBOT_FPS} Hz: " + ", ".join(sorted(derived)))
-    if resampling:
-        notes.append(f"resampled from {fps:g} Hz to {LEROBOT_FPS} Hz (state/action linear, images nearest frame)")
-    if recorded and task not in recorded:
-        notes.append(f"imported as {task} although the dataset records {' / '.join(sorted(recorded))} (force_task)")
-    return notes
 
 
 def _fill_images(data: TensorDictBase, images: dict, fps: float) -> None:
