@@ -123,7 +123,7 @@ def train(config: TrainConfig | dict, *, data=None) -> Path:
     The run directory is locked while training (``RUN.lock``, :func:`~sril_trl.files.lock.output_lock`).
     The dataset is checked first: its metadata against its checksum and its files against their recorded sizes
     (read-only), its task (a known one, whose ``env_state`` and ``action`` sizes the data has,
-    :func:`~sril_trl.data.demos.check_task`) against ``config.task``, its floating entries for NaN/inf
+    :func:`~sril_trl.data.integrity.check_task`) against ``config.task``, its floating entries for NaN/inf
     (:func:`check_finite`) and, on ``resume``, its identity against the checkpoint's (``data_fingerprint``:
     another dataset is refused unless ``config.allow_data_change``); a non-finite loss stops training with
     :class:`~sril_trl.errors.NonFiniteError` naming the step. A full disk is a

@@ -12,7 +12,7 @@ import torch
 
 from sril_trl import keys
 from sril_trl.data.chunks import check_dataset, check_finite, episode_segments, load_source, split_episodes
-from sril_trl.data.demos import check_task, dataset_fingerprint
+from sril_trl.data.integrity import check_task, dataset_fingerprint
 from sril_trl.envs.control import ServoGains
 from sril_trl.modules import CHECKPOINT_NAME, PRESETS, load_checkpoint
 from sril_trl.train_config import TrainConfig
