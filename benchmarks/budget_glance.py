@@ -1,0 +1,162 @@
+"""The six tasks at their chosen training budgets, at a glance: ACT (TE) against the paper's ACT, and the fast
+row (SRIL's executor with ACT's network on every-3rd-target demos re-simulated on stiff servos) against ACT (TE).
+
+Each task's rows come from the bench run that trained it at the budget its learning curve picked
+(`benchmarks/learning_curve.py`; the tasks without a curve keep the bench's 3000 steps, where ACT (TE) is
+already at or above the paper's ACT). Both bars of the issue are checked per task: ACT (TE) within 10 points of
+the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (TE, stock)'s robot time. Writes
+``table.md`` and ``glance.png`` to ``--out``; nothing is trained or evaluated.
+
+    python benchmarks/budget_glance.py
+    python benchmarks/budget_glance.py --source bimanual_stack=budget30k
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sril_trl.evaluation.table1 import PAPER_TABLE_I, PAPER_TASKS, pooled_cells
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+ACT_TE = ("act_te", "none", "stock")
+#: task -> (results folder, the fast row's key): the runs at each task's chosen budget
+SOURCES = {
+    "transfer_cube": ("fast_actnet", ("sril_act", "stride3", "high")),
+    "bimanual_extraction": ("fast_new", ("sril_act", "stride3", "firm")),
+    "bimanual_stack": ("budget10k", ("sril_act", "stride3", "firm")),
+    "bimanual_insertion": ("fast_actnet", ("sril_act", "stride3", "high")),
+    "transfer_restore": ("budget30k", ("sril_act", "stride3", "firm")),
+    "bimanual_restore": ("budget30k", ("sril_act", "stride3", "firm")),
+}
+#: the bars: ACT (TE) within this of the paper's ACT; the fast row within this of ACT (TE), at most this ratio
+PAPER_GAP, SUCCESS_GAP, TIME_RATIO = 0.10, 0.03, 0.35
+
+
+def glance_rows(summaries: dict[str, dict], sources: dict = SOURCES) -> list[dict]:
+    """One row per task of ``sources`` whose results folder is in ``summaries`` (folder -> summary.json)."""
+    out = []
+    for task, _, name, _ in PAPER_TASKS:
+        if task not in sources or sources[task][0] not in summaries:
+            continue
+        folder, fast_key = sources[task]
+        summary = summaries[folder]
+        if not any(r["task"] == task for r in summary["rows"]):
+            continue  # named in glance_table's footer
+        act, fast = (pooled_cells(summary["rows"], task, key) for key in (ACT_TE, fast_key))
+        if act is None or fast is None:
+            raise ValueError(f"{folder}/summary.json has no {'ACT (TE)' if act is None else fast_key} row of {task}")
+        success = act["columns"][-1]
+        paper = PAPER_TABLE_I[task]["act_te"][1]
+        ratio = fast["robot_time_s"] / act["robot_time_s"]
+        out.append({
+            "task": task, "name": name, "source": folder, "steps": summary["config"]["steps"],
+            "fast": fast_key, "seeds": min(act["seeds"], fast["seeds"]), "episodes": act["episodes"],
+            "act": act["rates"][success], "act_ci": act["ci95"][success], "paper": paper,
+            "fast_success": fast["rates"][success], "fast_ci": fast["ci95"][success],
+            "act_time": act["robot_time_s"], "fast_time": fast["robot_time_s"], "ratio": ratio,
+            "baseline_met": act["rates"][success] >= paper - PAPER_GAP - 1e-9,
+            "fast_met": fast["rates"][success] >= act["rates"][success] - SUCCESS_GAP - 1e-9
+            and ratio <= TIME_RATIO + 1e-9,
+        })
+    return out
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f}%"
+
+
+def glance_table(rows: list[dict], sources: dict = SOURCES) -> str:
+    """The markdown table of :func:`glance_rows`; the tasks of ``sources`` without rows are named under it."""
+    lines = ["| task | training steps | ACT (TE) | 95% CI | paper's ACT | ACT within 10 points | fast row | 95% CI "
+             "| robot time (fast / ACT (TE)) | ratio | fast row >= ACT - 3 at <= 0.35x | results |",
+             "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['name']} | {r['steps']} | {_pct(r['act'])} | {_pct(r['act_ci'][0])}-{_pct(r['act_ci'][1])} | "
+            f"{_pct(r['paper'])} | {'yes' if r['baseline_met'] else 'no'} | {_pct(r['fast_success'])} | "
+            f"{_pct(r['fast_ci'][0])}-{_pct(r['fast_ci'][1])} | {r['fast_time']:.2f} s / {r['act_time']:.2f} s | "
+            f"{r['ratio']:.2f}x | {'yes' if r['fast_met'] else 'no'} | `{r['source']}` ({r['fast'][1]}, "
+            f"{r['fast'][2]}; {r['seeds']} x {r['episodes'] // max(r['seeds'], 1)} episodes) |")
+    met = sum(r["fast_met"] for r in rows)
+    lines += ["", f"The fast row meets its bar on {met} of {len(rows)} tasks; ACT (TE) is within 10 points of the "
+              f"paper's ACT (or above it) on {sum(r['baseline_met'] for r in rows)} of {len(rows)}. Success is the "
+              "second stage's, pooled over the training seeds; robot time is the mean over successful episodes."]
+    shown = {r["task"] for r in rows}
+    missing = [f"{task} (`{folder}`)" for task, (folder, _) in sources.items() if task not in shown]
+    if missing:
+        lines.append(f"Not in the results yet: {', '.join(missing)}.")
+    return "\n".join(lines) + "\n"
+
+
+def glance_plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4.2))
+    x = range(len(rows))
+    for offset, key, ci, label, colour in ((-0.2, "act", "act_ci", "ACT (TE), stock servos", "tab:gray"),
+                                           (0.2, "fast_success", "fast_ci", "SRIL (ACT net), fast row", "tab:blue")):
+        values = [100 * r[key] for r in rows]
+        errors = [[max(0.0, 100 * (r[key] - r[ci][0])) for r in rows], [max(0.0, 100 * (r[ci][1] - r[key])) for r in rows]]
+        left.bar([i + offset for i in x], values, 0.4, yerr=errors, capsize=3, label=label, color=colour)
+    left.scatter(list(x), [100 * r["paper"] for r in rows], marker="_", s=600, color="black", zorder=3,
+                 label="the paper's ACT")
+    left.set_ylabel("success (%)")
+    left.set_ylim(0, 125)
+    left.set_yticks(range(0, 101, 20))
+    right.bar([i - 0.2 for i in x], [r["act_time"] for r in rows], 0.4, color="tab:gray", label="ACT (TE)")
+    right.bar([i + 0.2 for i in x], [r["fast_time"] for r in rows], 0.4, color="tab:blue", label="fast row")
+    for i, r in enumerate(rows):
+        right.annotate(f"{r['ratio']:.2f}x", (i + 0.2, r["fast_time"]), ha="center", va="bottom", fontsize=8)
+    right.set_ylabel("robot time to success (s)")
+    right.set_ylim(0, 1.25 * max(r["act_time"] for r in rows))
+    for ax in (left, right):
+        ax.set_xticks(list(x), [f"{r['name'].replace(' ', chr(10), 1)}\n({r['steps'] // 1000}k steps)" for r in rows],
+                      fontsize=8)
+        ax.legend(fontsize=8, ncol=3, loc="upper center")
+    fig.suptitle("The six tasks at their chosen training budgets (reported seeds)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--out", type=Path, default=RESULTS / "budget_glance")
+    parser.add_argument("--source", action="append", default=[], metavar="TASK=FOLDER",
+                        help="take TASK's rows from another results folder (its fast row key unchanged)")
+    args = parser.parse_args(argv)
+    sources = dict(SOURCES)
+    for item in args.source:
+        task, _, folder = item.partition("=")
+        if task not in sources or not folder:
+            print(f"budget_glance: --source {item!r} must be TASK=FOLDER with TASK one of {', '.join(sources)}",
+                  file=sys.stderr)
+            return 2
+        sources[task] = (folder, sources[task][1])
+    summaries = {}
+    for folder in dict.fromkeys(f for f, _ in sources.values()):
+        path = args.results / folder / "summary.json"
+        if path.is_file():
+            summaries[folder] = json.loads(path.read_text())
+    try:
+        rows = glance_rows(summaries, sources)
+    except ValueError as err:
+        print(f"budget_glance: {err}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table.md").write_text(glance_table(rows, sources))
+    glance_plot(rows, args.out / "glance.png")
+    print(glance_table(rows, sources))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
