@@ -127,7 +127,7 @@ def test_the_task_name_and_the_task_sizes_are_checked(dataset, tmp_path, caplog)
         with pytest.raises(DataIntegrityError, match=mislabelled):
             check()
     _rewrite_meta(dataset, task="no_such_task")
-    with caplog.at_level(logging.WARNING, logger="sril_trl.data.demos"):
+    with caplog.at_level(logging.WARNING, logger="sril_trl.data.integrity"):
         assert len(load_demos(dataset)) == 24  # a library reader takes it (synthetic task names), with a warning
     assert "names the task 'no_such_task', which is not a known task" in caplog.text
     unknown = rf"^{dataset} names the task 'no_such_task', which is not a known task \(known: bimanual_extraction, "
