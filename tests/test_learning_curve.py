@@ -57,3 +57,42 @@ def test_saved_only_evaluates_the_kept_points_of_an_unfinished_training(tmp_path
     assert curve.main(argv) == 0
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["rows"] == []
     assert not (tmp_path / "w2").exists()
+
+
+def test_fast_recipe_curve_trains_on_the_accelerated_recording_and_keeps_its_own_choice(tmp_path):
+    curve = _curve()
+    work, out = tmp_path / "work", tmp_path / "out"
+    base = ["--smoke", "--tasks", "transfer_cube", "--work", str(work), "--out", str(out)]
+    assert curve.main(base) == 0
+    assert curve.main([*base, "--downsample", "stride2", "--gains", "high"]) == 0
+    data = json.loads((work / "data" / "transfer_cube_2_stride2" / "meta.json").read_text())
+    assert data["observations"]["source"] == "recorded" and data["downsample"]["params"]["stride"] == 2
+    run = work / "runs" / "transfer_cube" / "act_tiny_d2_stride2_s0"
+    assert json.loads((run / "config.json").read_text())["data"] == str(work / "data" / "transfer_cube_2_stride2")
+    summary = json.loads((out / "summary.json").read_text())
+    assert [(r["data"], r["gains"], r["step"]) for r in summary["rows"]] == [
+        ("raw", "stock", 2), ("raw", "stock", 4), ("stride2 recorded", "high", 2), ("stride2 recorded", "high", 4)]
+    assert sorted(summary["chosen"]) == ["transfer_cube", "transfer_cube [stride2 recorded, on high]"]
+    evals = sorted(p.name for p in (out / "evals" / "transfer_cube").iterdir())
+    assert evals[-2:] == ["act_te_tiny_d2_stride2_s0_2_on_high.json", "act_te_tiny_d2_stride2_s0_4_on_high.json"]
+    assert json.loads((out / "evals" / "transfer_cube" / evals[-1]).read_text())["gains"]["name"] == "high"
+    assert "| transfer_cube | stride2 recorded | high | tiny | 2 | 4 |" in (out / "table.md").read_text()
+
+
+def test_rows_written_before_the_fast_recipe_curves_belong_to_their_task():
+    group = _curve().curve_group
+    assert group({"task": "bimanual_stack"}) == "bimanual_stack"
+    assert group({"task": "bimanual_stack", "data": "raw", "gains": "stock"}) == "bimanual_stack"
+    assert group({"task": "t", "data": "stride3 re-simulated (firm)", "gains": "firm"}) == \
+        "t [stride3 re-simulated (firm), on firm]"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--resimulate", "firm"], "--resimulate needs --downsample (the raw demos are the expert's own recording)"),
+    (["--downsample", "strid3"], "unknown demo acceleration 'strid3'"),
+    (["--downsample", "stride3", "--gains", "bogus"], "unknown gains preset 'bogus'"),
+])
+def test_bad_curve_arguments_fail_in_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        _curve().parse_args(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
