@@ -43,7 +43,7 @@ def register(sub) -> None:
                    "(see sril downsample --resimulate; needed for non-stock servos)")
     p.add_argument("--downsample", type=_strs, default=["spam"],
                    help="demo accelerations of the SRIL checkpoints: spam, spamP (SPAM keeping ~P%% of the steps), "
-                   "strideN (e.g. stride2.5), phaseP-C[qQ], entropy, entropyP-C (default: spam)")
+                   "strideN (e.g. stride2.5), phaseP-C[qQ], gripperP-C[lL], entropy, entropyP-C (default: spam)")
     p.add_argument("--gains", type=_strs, default=["stock"],
                    help="servo settings, each run by every row: stock, high, firm or arm=A;damping=D... (default: stock)")
     p.add_argument("--sril-gains", type=_strs, default=None,

@@ -82,7 +82,8 @@ def register(subparsers) -> None:
     parser.add_argument("--method", default="spam",
                         help="spam, spamP (SPAM with f_m solved to keep ~P%% of the steps, e.g. spam33), strideN "
                         "(e.g. stride3; stride2.5 alternates gaps of 3 and 2), phaseP-C (stride P in precise phases, C "
-                        "in casual ones, e.g. phase2-4; phase2-6q25: 25%% of the steps precise), entropy or "
+                        "in casual ones, e.g. phase2-4; phase2-6q25: 25%% of the steps precise), gripperP-C (stride P over each "
+                        "grasp and release and the 40 steps before it, C elsewhere; gripper2-5l25: 25 steps), entropy or "
                         "entropyP-C (its precise and casual strides, e.g. entropy2-6), "
                         "idle (pause removal) or stages joined by + "
                         "(idle+stride3: pauses removed, then every 3rd remaining step) (default: %(default)s)")

@@ -5,7 +5,10 @@ Methods by name (:func:`make_accelerator`): ``"spam"`` (SPAM, paper eq. 4-8, wit
 (every N-th target, e.g. ``"stride3"``; a fractional one, ``"stride2.5"``, alternates gaps of 3 and 2),
 ``"phaseP-C"`` (stride P in precise phases and C in casual ones, labelled by SPAM's intention,
 :class:`~sril_trl.transforms.phase.PhaseDownsample`, with ``phase`` parameters; e.g. ``"phase2-4"``;
-``"phase2-6q25"``: the quietest 25% of each episode's steps precise), ``"entropy"`` (entropy-guided, in the
+``"phase2-6q25"``: the quietest 25% of each episode's steps precise), ``"gripperP-C"`` (stride P over each
+grasp and release and the 40 steps before it, C elsewhere, labelled by the gripper commands,
+:class:`~sril_trl.transforms.gripper_phase.GripperPhaseDownsample`; ``"gripper2-5l25"``: 25 steps before),
+``"entropy"`` (entropy-guided, in the
 manner of DemoSpeedup, with an ACT proxy checkpoint trained on the raw demos; ``"entropyP-C"``: its precise
 and casual strides P and C, e.g. ``"entropy2-6"``), ``"idle"`` (pause removal,
 :class:`~sril_trl.transforms.idle.IdleRemoval`, with ``idle`` parameters), and stages joined by ``+``
@@ -26,7 +29,7 @@ Examples:
     >>> make_accelerator("fast")
     Traceback (most recent call last):
     ...
-    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), 'phaseP-C' or 'phaseP-CqQ' (P, C >= 1; Q in 1..99: % of steps precise), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
+    ValueError: unknown demo acceleration 'fast'; expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 or 2.5), 'phaseP-C' or 'phaseP-CqQ' (P, C >= 1; Q in 1..99: % of steps precise), 'gripperP-C' or 'gripperP-ClL' (P, C >= 1; L steps before each grasp and release), 'entropy' or 'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')
 """
 from __future__ import annotations
 
@@ -45,7 +48,7 @@ __all__ = ["make_accelerator", "act_proxy_sampler", "downsample_dataset", "is_en
 
 logger = logging.getLogger(__name__)
 
-ACCELERATION_METHODS = ("spam", "spamP", "strideN", "phaseP-C", "entropy", "entropyP-C", "idle", "idle+strideN")
+ACCELERATION_METHODS = ("spam", "spamP", "strideN", "phaseP-C", "gripperP-C", "entropy", "entropyP-C", "idle", "idle+strideN")
 
 
 def is_entropy(method: str) -> bool:
@@ -104,6 +107,12 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
 
         quantile = {} if match.group(3) is None else {"quantile": int(match.group(3)) / 100}  # phase2-6q25
         return PhaseDownsample(int(match.group(1)), int(match.group(2)), **{**(phase or {}), **quantile})
+    match = re.fullmatch(r"gripper(\d+)-(\d+)(?:l(\d+))?", method)
+    if match and min(int(match.group(1)), int(match.group(2))) >= 1:
+        from sril_trl.transforms.gripper_phase import GripperPhaseDownsample
+
+        lead = {} if match.group(3) is None else {"lead": int(match.group(3))}  # gripper2-5l25
+        return GripperPhaseDownsample(int(match.group(1)), int(match.group(2)), **lead)
     match = re.fullmatch(r"entropy(?:(\d+)-(\d+))?", method)
     if match and (match.group(1) is None or min(int(match.group(1)), int(match.group(2))) >= 1):
         if proxy is None:
@@ -116,7 +125,8 @@ def make_accelerator(method: str, *, spam: dict | None = None, proxy=None, entro
 
 
 _EXPECTED = ("expected 'spam', 'spamP' (P in 1..99: SPAM keeping ~P% of the steps), 'strideN' (N >= 1, e.g. 3 "
-             "or 2.5), 'phaseP-C' or 'phaseP-CqQ' (P, C >= 1; Q in 1..99: % of steps precise), 'entropy' or "
+             "or 2.5), 'phaseP-C' or 'phaseP-CqQ' (P, C >= 1; Q in 1..99: % of steps precise), 'gripperP-C' or "
+             "'gripperP-ClL' (P, C >= 1; L steps before each grasp and release), 'entropy' or "
              "'entropyP-C', 'idle' or stages joined by '+' (e.g. 'idle+stride3')")
 
 

@@ -16,7 +16,8 @@ first, that many side by side in their own processes
 (:func:`~sril_trl.evaluation.bench_checkpoints.train_checkpoints`: the same tensors as one after the other).
 
 Fast execution: ``downsample`` lists the demo accelerations SRIL is trained on (``spam``, ``strideN``,
-``phaseP-C``, ``entropy``) and ``gains`` the servos (:class:`~sril_trl.envs.control.ServoGains`). The baselines (ACT,
+``phaseP-C``, ``gripperP-C``, ``entropy``) and ``gains`` the servos
+(:class:`~sril_trl.envs.control.ServoGains`). The baselines (ACT,
 Diffusion Policy) are trained once on the raw demos and evaluated under every servo setting, so no speed-up
 is credited to the controller alone; SRIL gets one checkpoint per (acceleration, servos), trained on the
 accelerated demos re-simulated on those servos (``resimulate``, required for non-stock servos). With
@@ -94,7 +95,7 @@ class BenchConfig:
     diffusion: dict = field(default_factory=dict)
     spam: dict = field(default_factory=dict)
     resimulate: bool = False
-    #: demo accelerations of the SRIL checkpoints ("spam", "spamP", "strideN", "phaseP-C", "entropy", "entropyP-C")
+    #: demo accelerations of the SRIL checkpoints ("spam", "spamP", "strideN", "phaseP-C", "gripperP-C", "entropy", "entropyP-C")
     downsample: Sequence[str] = ("spam",)
     #: servo settings (preset names or "arm=..,damping=.." strings); the baselines run under each
     gains: Sequence[str] = ("stock",)
