@@ -78,6 +78,15 @@ def rollout(policy, seed: int, gains, max_steps, m: float | None = None) -> dict
     return classify(stage, action, td["next", "observation", "env_state"].numpy())
 
 
+def checkpoint_label(run: str) -> str:
+    """A checkpoint as the table names it: ``bench: run`` for a bench's (``.../BENCH/runs/TASK/RUN``), so two
+    benches' ``act_stride3_firm_s0`` stay apart; else the folder's name."""
+    parts = Path(run).parts
+    if len(parts) >= 4 and parts[-3] == "runs":
+        return f"{parts[-4]}: {parts[-1]}"
+    return Path(run).name
+
+
 def table(reports: list[dict]) -> str:
     """One row per probe report: the classes' counts and the median release geometry of the stacked and of
     the failed releases."""
@@ -93,7 +102,7 @@ def table(reports: list[dict]) -> str:
             return f"{np.median(values):.1f}" if values else "-"
 
         m = -0.01 if r.get("m") is None else r["m"]
-        lines.append(f"| {Path(r['run']).name} | {r.get('gains') or 'its own'} | {m:g} | {len(eps)} | "
+        lines.append(f"| {checkpoint_label(r['run'])} | {r.get('gains') or 'its own'} | {m:g} | {len(eps)} | "
                      + " | ".join(str(counts.get(c, 0)) for c in CLASSES)
                      + f" | {median('release_offset_cm', True)} / {median('release_offset_cm', False)}"
                      + f" | {median('release_height_cm', True)} / {median('release_height_cm', False)} |")

@@ -43,3 +43,5 @@ def test_table_counts_the_classes():
         {"class": "grasp fails"}]}]
     row = stack_probe.table(reports).splitlines()[2]
     assert row == "| act_s0 | firm | -0.01 | 3 | 1 | 0 | 1 | 0 | 0 | 1 | 0.2 / 3.0 | 0.3 / 1.0 |"
+    # a bench's checkpoint is named with its bench, so two benches' runs of one name stay apart
+    assert stack_probe.checkpoint_label("runs/bench/budget10k/runs/bimanual_stack/act_s0") == "budget10k: act_s0"
