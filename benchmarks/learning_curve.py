@@ -178,10 +178,9 @@ def point_run(run: Path, step: int, last: int) -> Path:
 def evaluate_point(args, task: str, run: Path, name: str) -> dict:
     from sril_trl.distributed import fingerprint
     from sril_trl.evaluation import store
+    from sril_trl.envs.control import parse_gains
     from sril_trl.evaluation.api import evaluate
     from sril_trl.modules import load_policy
-
-    from sril_trl.envs.control import parse_gains
 
     gains = parse_gains(args.gains) if args.gains else None
     result = args.out / "evals" / task / f"act_te_{name}{'_on_' + gains.name if gains else ''}.json"
