@@ -1,14 +1,15 @@
 """The six tasks at their chosen training budgets, at a glance: ACT (TE) against the paper's ACT, and the fast
 row (SRIL's executor with ACT's network on every-3rd-target demos re-simulated on stiff servos) against ACT (TE).
 
-Each task's rows come from the bench run that trained it at the budget its learning curve picked
-(`benchmarks/learning_curve.py`; the tasks without a curve keep the bench's 3000 steps, where ACT (TE) is
-already at or above the paper's ACT). Both bars of the issue are checked per task: ACT (TE) within 10 points of
+Each task's rows come from the bench run that trained it at its chosen budget: 30000 steps for the three tasks
+with a learning curve (`benchmarks/learning_curve.py`: the restore tasks' curves peak there; stack's is level
+from 10000 to 30000 on validation seeds, and its 10000-step rows, `budget10k`, are reported beside), and the
+bench's 3000 steps for the other three, where ACT (TE) is already at or above the paper's ACT. Both bars of the issue are checked per task: ACT (TE) within 10 points of
 the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (TE, stock)'s robot time. Writes
 ``table.md`` and ``glance.png`` to ``--out``; nothing is trained or evaluated.
 
     python benchmarks/budget_glance.py
-    python benchmarks/budget_glance.py --source bimanual_stack=budget30k
+    python benchmarks/budget_glance.py --source bimanual_stack=budget10k
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ ACT_TE = ("act_te", "none", "stock")
 SOURCES = {
     "transfer_cube": ("fast_actnet", ("sril_act", "stride3", "high")),
     "bimanual_extraction": ("fast_new", ("sril_act", "stride3", "firm")),
-    "bimanual_stack": ("budget10k", ("sril_act", "stride3", "firm")),
+    "bimanual_stack": ("budget30k", ("sril_act", "stride3", "firm")),
     "bimanual_insertion": ("fast_actnet", ("sril_act", "stride3", "high")),
     "transfer_restore": ("budget30k", ("sril_act", "stride3", "firm")),
     "bimanual_restore": ("budget30k", ("sril_act", "stride3", "firm")),

@@ -26,7 +26,7 @@ SUMMARIES = {
         row("transfer_cube", "sril_act", "stride3", "high", 0, 0.96, 1.4, TC),
         row("transfer_cube", "sril_act", "stride3", "high", 1, 0.92, 1.4, TC),
     ]),
-    "budget10k": summary(10000, [
+    "budget30k": summary(30000, [
         row("bimanual_stack", "act_te", "none", "stock", 0, 0.76, 7.8, STACK),
         row("bimanual_stack", "act_te", "none", "stock", 1, 0.82, 8.0, STACK),
         row("bimanual_stack", "sril_act", "stride3", "firm", 0, 0.28, 2.5, STACK),
@@ -44,7 +44,7 @@ def test_both_bars_by_hand():
     assert tc["ratio"] == pytest.approx(1.4 / 4.2)
     assert tc["baseline_met"] and tc["fast_met"]  # 92% >= the paper's 94.33% - 10; 94% >= 92% - 3 at 0.33x
     # stack: 79% is more than 10 points under the paper's 92.59%; 23% is far under 79% - 3
-    assert (stack["act"], stack["fast_success"], stack["steps"]) == (0.79, 0.23, 10000)
+    assert (stack["act"], stack["fast_success"], stack["steps"]) == (0.79, 0.23, 30000)
     assert not stack["baseline_met"] and not stack["fast_met"]
     table = glance.glance_table(rows)
     assert ("| Cube Transfer | 3000 | 92% | 85%-96% | 94% | yes | 94% | 88%-97% | 1.40 s / 4.20 s | 0.33x | yes | "
@@ -63,13 +63,13 @@ def test_the_time_bar_counts_too():
 
 
 def test_a_missing_row_and_a_bad_source_are_one_line(tmp_path, capsys):
-    folder = tmp_path / "budget10k"
+    folder = tmp_path / "budget30k"
     folder.mkdir()
-    rows = [r for r in SUMMARIES["budget10k"]["rows"] if r["variant"] == "act_te"]
-    (folder / "summary.json").write_text(json.dumps(summary(10000, rows)))
+    rows = [r for r in SUMMARIES["budget30k"]["rows"] if r["variant"] == "act_te"]
+    (folder / "summary.json").write_text(json.dumps(summary(30000, rows)))
     assert glance.main(["--results", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
-    assert capsys.readouterr().err == ("budget_glance: budget10k/summary.json has no ('sril_act', 'stride3', 'firm') "
+    assert capsys.readouterr().err == ("budget_glance: budget30k/summary.json has no ('sril_act', 'stride3', 'firm') "
                                        "row of bimanual_stack\n")
-    assert glance.main(["--source", "stack=budget30k"]) == 2
-    assert capsys.readouterr().err.startswith("budget_glance: --source 'stack=budget30k' must be TASK=FOLDER with "
+    assert glance.main(["--source", "stack=budget10k"]) == 2
+    assert capsys.readouterr().err.startswith("budget_glance: --source 'stack=budget10k' must be TASK=FOLDER with "
                                               "TASK one of transfer_cube, ")
