@@ -104,6 +104,26 @@ def test_a_bench_of_other_settings_replaces_the_previous_rows_with_a_warning(cap
     assert merge_other_tasks(new, _summary("bench --tasks c", ["c"], steps=10000)) is new  # the same tasks: replaced
 
 
+def test_a_downsample_method_added_for_one_task_keeps_the_other_tasks_rows():
+    from sril_trl.evaluation.store import merge_other_tasks
+
+    old = _summary("bench --tasks a --downsample stride3", ["a"], rows=[{"task": "a", "downsample": "stride3"}])
+    old["config"]["downsample"] = ["stride3"]
+    new = _summary("bench --tasks b --downsample stride3,gripper2-5", ["b"],
+                   rows=[{"task": "b", "downsample": m} for m in ("stride3", "gripper2-5")])
+    new["config"]["downsample"] = ["stride3", "gripper2-5"]
+    merged = merge_other_tasks(new, old)
+    assert [(r["task"], r["downsample"]) for r in merged["rows"]] == [
+        ("a", "stride3"), ("b", "stride3"), ("b", "gripper2-5")]
+    assert merged["config"]["downsample"] == ["stride3", "gripper2-5"] and merged["config"]["tasks"] == ["a", "b"]
+    assert merged["other_tasks_from"] == [{"command": "bench --tasks a --downsample stride3", "tasks": ["a"]}]
+    # in the other order too: a method the previous run had for its task stays named in the config
+    back = merge_other_tasks({**old, "config": {**old["config"], "tasks": ["a"]}}, merged)
+    assert back["config"]["downsample"] == ["stride3", "gripper2-5"]
+    assert [(r["task"], r["downsample"]) for r in back["rows"]] == [
+        ("b", "stride3"), ("b", "gripper2-5"), ("a", "stride3")]
+
+
 def test_a_setting_added_since_the_previous_summary_counts_as_its_default():
     from sril_trl.evaluation.bench import BenchConfig, _config_defaults
     from sril_trl.evaluation.store import merge_other_tasks, run_summary

@@ -218,13 +218,17 @@ def run_summary(command: str, cfg, rows: list[dict]) -> dict:
 #: config fields that say where and how a bench ran, not what it measured: a summary of other tasks made with
 #: other values of these is still the same benchmark
 EXECUTION_FIELDS = ("tasks", "workers", "train_jobs", "root", "cache")
+#: config fields that only add rows, each labelled with its value (a downsample method's rows name it): a run
+#: that adds one for its tasks is still the same benchmark as the summary of the other tasks
+ROW_FIELDS = ("downsample",)
 
 
 def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | None = None) -> dict:
     """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
-    are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`), so a bench run one task at a time
-    keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all and ``"other_tasks_from"``
-    the earlier commands whose rows it keeps. A previous summary of another configuration is replaced, with a
+    are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS` and :data:`ROW_FIELDS`), so a bench
+    run one task at a time keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all,
+    ``config["downsample"]`` every method of the two (each row names its own), and ``"other_tasks_from"`` the
+    earlier commands whose rows it keeps. A previous summary of another configuration is replaced, with a
     warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs lacks
     (a summary written before the setting existed) counts as its value in ``defaults``.
 
@@ -237,6 +241,9 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
         >>> newer = {**new, "config": {**new["config"], "phase": {}}}  # a setting added since ``old``
         >>> [r["task"] for r in merge_other_tasks(newer, old, defaults={"phase": {}})["rows"]]
         ['a', 'b']
+        >>> more = {**new, "config": {**new["config"], "downsample": ["stride3", "gripper2-5"]}}  # a method for b
+        >>> merge_other_tasks(more, {**old, "config": {**old["config"], "downsample": ["stride3"]}})["config"]
+        {'tasks': ['a', 'b'], 'steps': 3, 'downsample': ['stride3', 'gripper2-5']}
     """
     if not previous or not previous.get("rows"):
         return summary
@@ -247,7 +254,7 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
     other_tasks = list(dict.fromkeys(r["task"] for r in kept))
     defaults = defaults or {}
     new_config, old_config = summary["config"], previous.get("config", {})
-    differ = sorted(k for k in set(new_config) | set(old_config) if k not in EXECUTION_FIELDS
+    differ = sorted(k for k in set(new_config) | set(old_config) if k not in EXECUTION_FIELDS + ROW_FIELDS
                     and new_config.get(k, defaults.get(k)) != old_config.get(k, defaults.get(k)))
     if differ:
         logger.warning("the previous summary.json (tasks %s) was made with other settings (%s): its rows are "
@@ -263,7 +270,9 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
         earlier.append({"command": previous.get("command", ""), "tasks": own})
     order = [t for t in previous["config"].get("tasks", []) if t in other_tasks] + tasks
     logger.info("summary.json keeps the rows of %s from the previous run", ", ".join(other_tasks))
-    return {**summary, "config": {**summary["config"], "tasks": list(dict.fromkeys(order + other_tasks))},
+    rows_from = {k: list(dict.fromkeys([*(old_config.get(k) or []), *(new_config.get(k) or [])]))
+                 for k in ROW_FIELDS if k in new_config or k in old_config}
+    return {**summary, "config": {**summary["config"], "tasks": list(dict.fromkeys(order + other_tasks)), **rows_from},
             "rows": sorted(kept + summary["rows"], key=lambda r: order.index(r["task"]) if r["task"] in order
                            else len(order)),
             "other_tasks_from": earlier}
