@@ -83,3 +83,8 @@ def test_table_counts_the_classes():
     assert stack_probe.table(old).splitlines()[2].endswith("| +0.2, +0.0 | -, - | -, - | -, - |")
     # a bench's checkpoint is named with its bench, so two benches' runs of one name stay apart
     assert stack_probe.checkpoint_label("runs/bench/budget10k/runs/bimanual_stack/act_s0") == "budget10k: act_s0"
+
+
+def test_a_missing_dataset_is_one_line(tmp_path, capsys):
+    assert stack_probe.main(["--data", str(tmp_path / "none")]) == 2
+    assert capsys.readouterr().err == f"stack_probe: {tmp_path / 'none'} is not a dataset (no meta.json)\n"
