@@ -8,8 +8,15 @@ bench's 3000 steps for the other three, where ACT (TE) is already at or above th
 the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (TE, stock)'s robot time. Writes
 ``table.md`` and ``glance.png`` to ``--out``; nothing is trained or evaluated.
 
+``--recorded`` checks issue 27's two bars instead, on the rows trained on *recorded* accelerated demos (no
+re-simulation): SRIL (ACT net) on the stock servos at >= ACT (TE) - 3 points in <= 0.5x of ACT (TE, stock)'s robot
+time, and on stiffer servos at the same success in <= 0.35x. ACT (TE) and the recorded rows come from two bench runs
+on the same raw demos and evaluation seeds, at the same training budget (checked); written to
+``benchmarks/results/recorded_glance/``.
+
     python benchmarks/budget_glance.py
     python benchmarks/budget_glance.py --source bimanual_stack=budget10k
+    python benchmarks/budget_glance.py --recorded
 """
 from __future__ import annotations
 
@@ -34,6 +41,27 @@ SOURCES = {
 }
 #: the bars: ACT (TE) within this of the paper's ACT; the fast row within this of ACT (TE), at most this ratio
 PAPER_GAP, SUCCESS_GAP, TIME_RATIO = 0.10, 0.03, 0.35
+#: issue 27's time bars for rows trained on recorded demos: on the servos that recorded them, and on stiffer ones
+STOCK_RATIO = 0.5
+#: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key), ...]), at the budget of the rows
+#: trained on recorded demos: 30000 steps where the chosen budget's recorded rows exist, else the bench's 3000
+RECORDED_SOURCES = {
+    "transfer_cube": ("fast_actnet", [("recorded", ("sril_act", "stride3", "stock")),
+                                      ("recorded", ("sril_act", "stride3 recorded", "high")),
+                                      ("recorded_stride2", ("sril_act", "stride2", "stock")),
+                                      ("recorded_stride25", ("sril_act", "stride2.5", "stock"))]),
+    "bimanual_extraction": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
+                                         ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
+    "bimanual_stack": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                     ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
+    "bimanual_insertion": ("fast_actnet", [("recorded", ("sril_act", "stride3", "stock")),
+                                           ("recorded", ("sril_act", "stride3 recorded", "high")),
+                                           ("recorded_stride2", ("sril_act", "stride2", "stock"))]),
+    "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                       ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
+    "bimanual_restore": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
+                                      ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
+}
 
 
 def glance_rows(summaries: dict[str, dict], sources: dict = SOURCES) -> list[dict]:
@@ -63,6 +91,82 @@ def glance_rows(summaries: dict[str, dict], sources: dict = SOURCES) -> list[dic
             and ratio <= TIME_RATIO + 1e-9,
         })
     return out
+
+
+def recorded_rows(summaries: dict[str, dict], sources: dict = RECORDED_SOURCES) -> list[dict]:
+    """One row per recorded-data row of ``sources`` found in ``summaries``, against its task's ACT (TE, stock).
+
+    Raises ``ValueError`` when a recorded row's folder holds the task but not that row, when ACT (TE)'s folder
+    lacks ACT (TE), or when the two were trained for different numbers of steps.
+    """
+    out = []
+    for task, _, name, _ in PAPER_TASKS:
+        if task not in sources or sources[task][0] not in summaries:
+            continue
+        act_folder, entries = sources[task]
+        if not any(r["task"] == task for r in summaries[act_folder]["rows"]):
+            continue
+        act = pooled_cells(summaries[act_folder]["rows"], task, ACT_TE)
+        if act is None:
+            raise ValueError(f"{act_folder}/summary.json has no ACT (TE) row of {task}")
+        success = act["columns"][-1]
+        for folder, key in entries:
+            summary = summaries.get(folder)
+            if summary is None or not any(r["task"] == task for r in summary["rows"]):
+                continue  # named in recorded_table's footer
+            fast = pooled_cells(summary["rows"], task, key)
+            if fast is None:
+                raise ValueError(f"{folder}/summary.json has no {key} row of {task}")
+            steps = summary["config"]["steps"], summaries[act_folder]["config"]["steps"]
+            if steps[0] != steps[1]:
+                raise ValueError(f"{task}: {folder} trained {steps[0]} steps and {act_folder} {steps[1]} steps; "
+                                 "a ratio needs one budget")
+            bar = STOCK_RATIO if key[2] == "stock" else TIME_RATIO
+            ratio = fast["robot_time_s"] / act["robot_time_s"]
+            out.append({
+                "task": task, "name": name, "steps": steps[0], "act_source": act_folder, "source": folder,
+                "fast": key, "bar": bar, "episodes": fast["episodes"], "seeds": fast["seeds"],
+                "act": act["rates"][success], "act_ci": act["ci95"][success],
+                "fast_success": fast["rates"][success], "fast_ci": fast["ci95"][success],
+                "act_time": act["robot_time_s"], "fast_time": fast["robot_time_s"], "ratio": ratio,
+                "fast_met": fast["rates"][success] >= act["rates"][success] - SUCCESS_GAP - 1e-9
+                and ratio <= bar + 1e-9,
+            })
+    return out
+
+
+def recorded_table(rows: list[dict], sources: dict = RECORDED_SOURCES) -> str:
+    """The markdown table of :func:`recorded_rows`, with the per-servo task counts of issue 27's targets."""
+    lines = ["| task | training steps | ACT (TE, stock) | 95% CI | recorded row | servos | success | 95% CI "
+             "| robot time (row / ACT (TE)) | ratio | bar | met | results |",
+             "|---|---:|---:|---:|---|---|---:|---:|---:|---:|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['name']} | {r['steps']} | {_pct(r['act'])} | {_pct(r['act_ci'][0])}-{_pct(r['act_ci'][1])} | "
+            f"{_method(r['fast'])} recorded | {r['fast'][2]} | {_pct(r['fast_success'])} | "
+            f"{_pct(r['fast_ci'][0])}-{_pct(r['fast_ci'][1])} | {r['fast_time']:.2f} s / {r['act_time']:.2f} s | "
+            f"{r['ratio']:.2f}x | >= ACT - 3 at <= {r['bar']:.2f}x | {'yes' if r['fast_met'] else 'no'} | "
+            f"`{r['source']}` / `{r['act_source']}` ({r['seeds']} x {r['episodes'] // max(r['seeds'], 1)} episodes) |")
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    lines.append("")
+    for servos, label in ((True, "stock servos (<= 0.5x)"), (False, "stiffer servos (<= 0.35x)")):
+        mine = [r for r in rows if (r["fast"][2] == "stock") == servos]
+        stride3 = {r["task"] for r in mine if r["fast_met"] and _method(r["fast"]) == "stride3"}
+        anyrow = {r["task"] for r in mine if r["fast_met"]}
+        lines.append(f"On the {label}: met on {len(stride3)} of {len(tasks)} tasks by the stride3 row, on "
+                     f"{len(anyrow)} by any recorded row listed.")
+    lines.append("Success is the second stage's, pooled over the training seeds; robot time is the mean over "
+                 "successful episodes; ACT (TE) and the recorded rows share demos, evaluation seeds and budget.")
+    missing = [f"{task} (`{folder}`)" for task, (_, entries) in sources.items() for folder, _ in entries
+               if task in sources and not any(r["task"] == task and r["source"] == folder for r in rows)]
+    if missing:
+        lines.append(f"Not in the results yet: {', '.join(dict.fromkeys(missing))}.")
+    return "\n".join(lines) + "\n"
+
+
+def _method(key: tuple[str, str, str]) -> str:
+    """The acceleration method of a row key (``"stride3 recorded"`` -> ``"stride3"``)."""
+    return key[1].removesuffix(" recorded")
 
 
 def _pct(x: float) -> str:
@@ -133,7 +237,11 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS / "budget_glance")
     parser.add_argument("--source", action="append", default=[], metavar="TASK=FOLDER",
                         help="take TASK's rows from another results folder (its fast row key unchanged)")
+    parser.add_argument("--recorded", action="store_true",
+                        help="issue 27's bars on the rows trained on recorded demos (to results/recorded_glance)")
     args = parser.parse_args(argv)
+    if args.recorded:
+        return _main_recorded(args)
     sources = dict(SOURCES)
     for item in args.source:
         task, _, folder = item.partition("=")
@@ -156,6 +264,22 @@ def main(argv=None) -> int:
     (args.out / "table.md").write_text(glance_table(rows, sources))
     glance_plot(rows, args.out / "glance.png")
     print(glance_table(rows, sources))
+    return 0
+
+
+def _main_recorded(args) -> int:
+    out = args.out if args.out != RESULTS / "budget_glance" else args.results / "recorded_glance"
+    folders = {f for act, entries in RECORDED_SOURCES.values() for f in [act] + [e[0] for e in entries]}
+    summaries = {f: json.loads((args.results / f / "summary.json").read_text()) for f in sorted(folders)
+                 if (args.results / f / "summary.json").is_file()}
+    try:
+        rows = recorded_rows(summaries)
+    except ValueError as err:
+        print(f"budget_glance: {err}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(recorded_table(rows))
+    print(recorded_table(rows))
     return 0
 
 

@@ -73,3 +73,52 @@ def test_a_missing_row_and_a_bad_source_are_one_line(tmp_path, capsys):
     assert glance.main(["--source", "stack=budget10k"]) == 2
     assert capsys.readouterr().err.startswith("budget_glance: --source 'stack=budget10k' must be TASK=FOLDER with "
                                               "TASK one of transfer_cube, ")
+
+
+def recorded(task, gains, seed, success, robot_time, stages, downsample="stride3"):
+    return dict(row(task, "sril_act", downsample, gains, seed, success, robot_time, stages), train_data="recorded",
+                train_gains="stock")
+
+
+RECORDED = {
+    "budget30k": SUMMARIES["budget30k"],
+    "recorded30k": summary(30000, [
+        recorded("bimanual_stack", "stock", 0, 0.80, 3.0, STACK), recorded("bimanual_stack", "stock", 1, 0.76, 3.0, STACK),
+        recorded("bimanual_stack", "firm", 0, 0.74, 2.6, STACK), recorded("bimanual_stack", "firm", 1, 0.80, 2.8, STACK),
+    ]),
+}
+RECORDED_SOURCES = {"bimanual_stack": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                                     ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
+                    "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock"))])}
+
+
+def test_recorded_bars_by_hand():
+    stock, firm = glance.recorded_rows(RECORDED, RECORDED_SOURCES)
+    # ACT (TE) (38 + 41) / 100 = 79% in (7.8 + 8.0) / 2 = 7.9 s; stock (40 + 38) / 100 = 78% in 3.0 s: 0.38x <= 0.5x
+    assert (stock["act"], stock["fast_success"], stock["bar"]) == (0.79, 0.78, 0.5)
+    assert stock["ratio"] == pytest.approx(3.0 / 7.9) and stock["fast_met"]
+    # firm (37 + 40) / 100 = 77% >= 79% - 3 in 2.7 s: 0.342x <= 0.35x
+    assert (firm["fast_success"], firm["bar"], firm["fast"][1]) == (0.77, 0.35, "stride3 recorded")
+    assert firm["ratio"] == pytest.approx(2.7 / 7.9) and firm["fast_met"]
+    table = glance.recorded_table([stock, firm], RECORDED_SOURCES)
+    assert ("| Bimanual Stack | 30000 | 79% | 70%-86% | stride3 recorded | firm | 77% | 68%-84% | 2.70 s / 7.90 s | "
+            "0.34x | >= ACT - 3 at <= 0.35x | yes | `recorded30k` / `budget30k` (2 x 50 episodes) |") in table
+    assert "On the stock servos (<= 0.5x): met on 1 of 1 tasks by the stride3 row, on 1 by any" in table
+    assert table.endswith("Not in the results yet: transfer_restore (`recorded30k`).\n")
+    slow = {"budget30k": RECORDED["budget30k"], "recorded30k": summary(30000, [
+        recorded("bimanual_stack", "firm", 0, 0.80, 2.8, STACK), recorded("bimanual_stack", "firm", 1, 0.80, 2.8, STACK)])}
+    firm_only = {"bimanual_stack": ("budget30k", [("recorded30k", ("sril_act", "stride3 recorded", "firm"))])}
+    assert not glance.recorded_rows(slow, firm_only)[0]["fast_met"]  # 80% at 2.8 / 7.9 = 0.354x > 0.35x
+
+
+def test_recorded_rows_need_one_budget(tmp_path, capsys):
+    other = {"budget30k": RECORDED["budget30k"], "recorded30k": dict(RECORDED["recorded30k"], config={"steps": 3000})}
+    with pytest.raises(ValueError, match=r"^bimanual_stack: recorded30k trained 3000 steps and budget30k 30000 steps; "
+                                         r"a ratio needs one budget$"):
+        glance.recorded_rows(other, RECORDED_SOURCES)
+    for name, data in other.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(data))
+    assert glance.main(["--recorded", "--results", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == ("budget_glance: bimanual_stack: recorded30k trained 3000 steps and budget30k "
+                                       "30000 steps; a ratio needs one budget\n")
