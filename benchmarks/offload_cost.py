@@ -6,7 +6,7 @@ A calibrated COT is chosen on 20 validation episodes to lose at most 2 points ag
 on the reported seeds a single pair moves by the noise of two 50-episode rates; this pools every pair so that
 one row's loss can be read against the rest. Merged summaries (``sril table1`` and ``glance`` outputs, whose
 rows carry a ``source``) are left out: their rows are copies of the benches'. Nothing is trained or evaluated;
-writes ``table.md`` and ``differences.png`` to ``--out``.
+writes ``table.md`` (its first paragraph also as ``pooled.md``) and ``differences.png`` to ``--out``.
 
     python benchmarks/offload_cost.py
 """
@@ -135,9 +135,11 @@ def main(argv=None) -> int:
         print(f"offload_cost: no pair of rows with and without offloading under {args.results}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table.md").write_text(offload_table(pairs))
+    table = offload_table(pairs)
+    (args.out / "table.md").write_text(table)
+    (args.out / "pooled.md").write_text(table.split("\n\n")[0] + "\n")
     offload_plot(pairs, args.out / "differences.png")
-    print(offload_table(pairs).split("\n\n")[0])
+    print(table.split("\n\n")[0])
     return 0
 
 
