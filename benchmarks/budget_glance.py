@@ -142,9 +142,9 @@ def recorded_table(rows: list[dict], sources: dict = RECORDED_SOURCES) -> str:
              "|---|---:|---:|---:|---|---|---:|---:|---:|---:|---|---|---|"]
     for r in rows:
         lines.append(
-            f"| {r['name']} | {r['steps']} | {_pct(r['act'])} | {_pct(r['act_ci'][0])}-{_pct(r['act_ci'][1])} | "
+            f"| {r['name']} | {r['steps']} | {_pct(r['act'])} | {_interval(r['act_ci'])} | "
             f"{_method(r['fast'])} recorded | {r['fast'][2]} | {_pct(r['fast_success'])} | "
-            f"{_pct(r['fast_ci'][0])}-{_pct(r['fast_ci'][1])} | {r['fast_time']:.2f} s / {r['act_time']:.2f} s | "
+            f"{_interval(r['fast_ci'])} | {r['fast_time']:.2f} s / {r['act_time']:.2f} s | "
             f"{r['ratio']:.2f}x | >= ACT - 3 at <= {r['bar']:.2f}x | {'yes' if r['fast_met'] else 'no'} | "
             f"`{r['source']}` / `{r['act_source']}` ({r['seeds']} x {r['episodes'] // max(r['seeds'], 1)} episodes) |")
     tasks = list(dict.fromkeys(r["task"] for r in rows))
@@ -158,7 +158,7 @@ def recorded_table(rows: list[dict], sources: dict = RECORDED_SOURCES) -> str:
     lines.append("Success is the second stage's, pooled over the training seeds; robot time is the mean over "
                  "successful episodes; ACT (TE) and the recorded rows share demos, evaluation seeds and budget.")
     missing = [f"{task} (`{folder}`)" for task, (_, entries) in sources.items() for folder, _ in entries
-               if task in sources and not any(r["task"] == task and r["source"] == folder for r in rows)]
+               if not any(r["task"] == task and r["source"] == folder for r in rows)]
     if missing:
         lines.append(f"Not in the results yet: {', '.join(dict.fromkeys(missing))}.")
     return "\n".join(lines) + "\n"
@@ -173,6 +173,10 @@ def _pct(x: float) -> str:
     return f"{100 * x:.0f}%"
 
 
+def _interval(ci: tuple[float, float]) -> str:
+    return f"{_pct(ci[0])}-{_pct(ci[1])}"
+
+
 def glance_table(rows: list[dict], sources: dict = SOURCES) -> str:
     """The markdown table of :func:`glance_rows`; the tasks of ``sources`` without rows are named under it."""
     lines = ["| task | training steps | ACT (TE) | 95% CI | paper's ACT | ACT within 10 points | fast row | 95% CI "
@@ -180,9 +184,9 @@ def glance_table(rows: list[dict], sources: dict = SOURCES) -> str:
              "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---|---|"]
     for r in rows:
         lines.append(
-            f"| {r['name']} | {r['steps']} | {_pct(r['act'])} | {_pct(r['act_ci'][0])}-{_pct(r['act_ci'][1])} | "
+            f"| {r['name']} | {r['steps']} | {_pct(r['act'])} | {_interval(r['act_ci'])} | "
             f"{_pct(r['paper'])} | {'yes' if r['baseline_met'] else 'no'} | {_pct(r['fast_success'])} | "
-            f"{_pct(r['fast_ci'][0])}-{_pct(r['fast_ci'][1])} | {r['fast_time']:.2f} s / {r['act_time']:.2f} s | "
+            f"{_interval(r['fast_ci'])} | {r['fast_time']:.2f} s / {r['act_time']:.2f} s | "
             f"{r['ratio']:.2f}x | {'yes' if r['fast_met'] else 'no'} | `{r['source']}` ({r['fast'][1]}, "
             f"{r['fast'][2]}; {r['seeds']} x {r['episodes'] // max(r['seeds'], 1)} episodes) |")
     met = sum(r["fast_met"] for r in rows)
