@@ -3,7 +3,8 @@
 :func:`launch` runs a function on N local ranks (each in the process group of them, one torch thread) and returns
 rank 0's result; the exception of the rank that failed first is re-raised in the caller as it was.
 :func:`launch_command` runs ``python -m sril_trl ARGV`` on N local ranks (``sril train --nproc N``). Both refuse
-more ranks than the machine runs side by side (:func:`check_local_processes`).
+more ranks than the machine runs side by side (:func:`check_local_processes`). :func:`sigterm_as_interrupt` makes a
+``kill PID`` (SIGTERM) of a process that started workers of its own stop them as Ctrl-C does.
 
 A rank that dies without an error (killed by a signal: ``kill -9``, the OOM killer) is named, with how it ended,
 as :class:`RankDiedError` (``rank 1 of 2 was killed by SIGKILL; the other ranks were stopped``), not the ranks
@@ -27,6 +28,7 @@ import os
 import signal
 import sys
 import tempfile
+import threading
 import uuid
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
@@ -37,7 +39,8 @@ from sril_trl import distributed
 from sril_trl.distributed import describe_exit, process_group
 from sril_trl.errors import DistributedError
 
-__all__ = ["available_processes", "check_local_processes", "launch", "launch_command", "RankDiedError"]
+__all__ = ["available_processes", "check_local_processes", "launch", "launch_command", "RankDiedError",
+           "sigterm_as_interrupt"]
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +76,40 @@ def check_local_processes(n: int, device="cpu", option: str = "--nproc") -> None
                                    f"{limit} (one process per GPU)")
         raise DistributedError(f"{option} {n} exceeds the {limit} CPU cores this process may use; use at most {limit} "
                                "(one single-threaded process per core)")
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Inside, SIGTERM raises ``KeyboardInterrupt`` in the main thread (as the elastic agent's handler does for
+    :func:`launch`), so that a process holding workers of its own stops them on ``kill PID`` as on Ctrl-C, instead
+    of dying at once and leaving them running (and holding their locks). The previous handler is restored on
+    leaving; outside the main thread this is a no-op (only it may set handlers).
+
+    Examples:
+        >>> import os, signal
+        >>> from sril_trl.launcher import sigterm_as_interrupt
+        >>> before = signal.getsignal(signal.SIGTERM)
+        >>> try:
+        ...     with sigterm_as_interrupt():
+        ...         os.kill(os.getpid(), signal.SIGTERM)
+        ... except KeyboardInterrupt as err:
+        ...     print(err)
+        terminated by SIGTERM
+        >>> signal.getsignal(signal.SIGTERM) is before
+        True
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt(f"terminated by {signal.Signals(signum).name}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _launch_config(nproc: int, start_method: str):

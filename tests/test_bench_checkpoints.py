@@ -1,7 +1,14 @@
 """The bench's checkpoints trained side by side (``sril bench --train-jobs N``, ``sril demo``)."""
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -59,3 +66,61 @@ def test_more_train_jobs_than_cores_are_refused_before_anything_runs(tmp_path):
     with pytest.raises(DistributedError, match=r"^train_jobs 10000 exceeds the \d+ CPU cores"):
         run_bench(cfg)
     assert not (tmp_path / "c").exists()
+
+
+_TRAIN_UNTIL_KILLED = """
+import sys
+from pathlib import Path
+from sril_trl.data import record_demos
+from sril_trl.evaluation.bench import BenchConfig
+from sril_trl.evaluation.bench_checkpoints import CheckpointJob, train_checkpoints
+
+if __name__ == "__main__":
+    root = Path(sys.argv[1])
+    record_demos("transfer_cube", 2, root / "demos", seed=0, progress=False)
+    cfg = BenchConfig(name="term", cache=str(root), tasks=["transfer_cube"], steps=10**7, batch_size=4,
+                      chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1})
+    jobs = [CheckpointJob("transfer_cube", "act", seed, root / "demos") for seed in (0, 1)]
+    try:
+        train_checkpoints(cfg, jobs, processes=2)
+    except KeyboardInterrupt as err:
+        print(f"stopped: {err}", file=sys.stderr)
+        sys.exit(130)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[-1][0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+@two_cores
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads /proc for the workers")
+def test_sigterm_of_the_caller_stops_the_side_by_side_trainings(tmp_path):
+    # a `kill PID` of the bench used to end it at once and leave its two trainings running, holding their locks
+    script = tmp_path / "train.py"
+    script.write_text(_TRAIN_UNTIL_KILLED)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stderr=subprocess.PIPE, text=True)
+    locks = [tmp_path / "term" / "runs" / "transfer_cube" / f"act_s{seed}.lock" for seed in (0, 1)]
+    deadline = time.monotonic() + 120
+    while not all(lock.exists() for lock in locks) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert all(lock.exists() for lock in locks), proc.stderr.read() if proc.poll() is not None else "no locks"
+    workers = [json.loads(lock.read_text())["pid"] for lock in locks]
+    try:
+        assert all(_alive(pid) for pid in workers)
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 130, stderr
+        assert "stopped: terminated by SIGTERM" in stderr
+        deadline = time.monotonic() + 10
+        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(pid) for pid in workers)
+        assert not any((lock.parent / lock.stem / "done.json").exists() for lock in locks)
+    finally:  # a failure leaves no training running
+        for pid in [proc.pid] + [pid for pid in workers if _alive(pid)]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

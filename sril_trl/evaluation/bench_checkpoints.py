@@ -6,7 +6,9 @@ preset, training seed, dataset, name tag); :func:`train_checkpoint` trains it in
 training resumes from its ``checkpoint.pt``). :func:`train_checkpoints` trains a list of them ``processes`` at a
 time, each in its own spawned process with the caller's torch thread count, so a checkpoint is the same tensors
 whether it was trained alone or beside others (``sril bench --train-jobs N``). As with any spawned process, a
-script that calls it with ``processes`` > 1 needs the ``if __name__ == "__main__":`` guard.
+script that calls it with ``processes`` > 1 needs the ``if __name__ == "__main__":`` guard. Ctrl-C or a ``kill`` of
+the caller (SIGTERM) stops every training it started (each resumes from its ``checkpoint.pt`` on the next run);
+only a ``kill -9`` of the caller leaves them running to their end.
 
 Examples:
     >>> from sril_trl.evaluation.bench import BenchConfig
@@ -28,6 +30,7 @@ import torch
 from tqdm.auto import tqdm
 
 from sril_trl.data.demos import atomic_write_json
+from sril_trl.launcher import sigterm_as_interrupt
 
 __all__ = ["CheckpointJob", "DIFFUSION_OVERRIDES", "checkpoint_dir", "train_checkpoint", "train_checkpoints"]
 
@@ -110,7 +113,7 @@ def train_checkpoints(cfg, jobs: list[CheckpointJob], processes: int) -> list[Pa
     context = multiprocessing.get_context("spawn")  # fork is unsafe once torch's thread pools exist
     pool = ProcessPoolExecutor(max_workers=processes, mp_context=context)
     try:
-        with tqdm(total=len(todo), desc="train checkpoints", unit="ckpt") as bar:
+        with sigterm_as_interrupt(), tqdm(total=len(todo), desc="train checkpoints", unit="ckpt") as bar:
             pending = {pool.submit(_train_in_process, cfg, job, threads, level) for job in todo}
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
