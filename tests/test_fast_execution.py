@@ -332,6 +332,24 @@ def test_bench_rows_by_acceleration_and_servos(tmp_path):
         run_bench(BenchConfig(**{**cfg.__dict__, "policy": {"nhead": 2}}))
 
 
+def test_bench_calibrates_again_when_asked_for_other_calibration_settings(tmp_path):
+    # a rerun with more calibration episodes (or other COTs) used to reuse the old calibration silently
+    cfg = BenchConfig(name="cal", tasks=["transfer_cube"], train_seeds=[0], demos=2, episodes=1, max_steps=6,
+                      steps=2, batch_size=4, chunk_size=5, d_model=16, policy={"nheads": 2, "enc_layers": 1},
+                      variants=["sril_act"], downsample=["stride2"], calibrate=True, calibrate_episodes=1,
+                      calibrate_cots=[0.5], root=str(tmp_path / "results"), cache=str(tmp_path / "cache"))
+    path = tmp_path / "cache" / "cal" / "runs" / "transfer_cube" / "act_stride2_stock_s0" / "calibration.json"
+    run_bench(cfg)
+    first = json.loads(path.read_text())
+    assert (first["episodes"], [e["cot"] for e in first["sweep"]]) == (1, [1.0, 0.5])
+    run_bench(cfg)  # the same settings: the same calibration, not made again
+    assert json.loads(path.read_text())["wall_s"] == first["wall_s"]
+    summary = run_bench(BenchConfig(**{**cfg.__dict__, "calibrate_episodes": 2, "calibrate_cots": [0.7]}))
+    again = json.loads(path.read_text())
+    assert (again["episodes"], again["seeds"], [e["cot"] for e in again["sweep"]]) == (2, [200_000, 200_001], [1.0, 0.7])
+    assert summary["rows"][-1]["offload"]["cot"] == again["cot"], (summary["rows"], again)
+
+
 def test_bench_rows_on_recorded_demos_run_one_checkpoint_on_every_servo_setting(tmp_path):
     # no re-simulation: the accelerated demos keep their recorded (stock) observations; one checkpoint per
     # seed, calibrated and evaluated on each servo setting, its rows labelled with what it was trained on

@@ -131,12 +131,28 @@ def test_a_setting_added_since_the_previous_summary_counts_as_its_default():
     defaults = _config_defaults()
     assert defaults["calibrate_episodes"] == 20 and defaults["spam"] == {} and defaults["max_steps"] is None
     new = run_summary("bench --tasks b", BenchConfig(name="x", tasks=["b"]), [{"task": "b"}])
-    old_config = {k: v for k, v in new["config"].items() if k != "calibrate_episodes"}  # written before it existed
+    old_config = {k: v for k, v in new["config"].items() if k not in ("calibrate_episodes", "spam")}  # written before
     old = {"command": "bench --tasks a", "config": {**old_config, "tasks": ["a"]}, "rows": [{"task": "a"}]}
     assert [r["task"] for r in merge_other_tasks(new, old, defaults=defaults)["rows"]] == ["a", "b"]
     # the added setting at another value than its default: other settings, the old rows go
-    changed = {**new, "config": {**new["config"], "calibrate_episodes": 40}}
+    changed = {**new, "config": {**new["config"], "spam": {"cutoff_hz": 2.0}}}
     assert merge_other_tasks(changed, old, defaults=defaults) is changed
+    # b's COTs calibrated on 40 episodes: the same benchmark, a's rows kept with the 20 they were calibrated on
+    calibrated = {**new, "config": {**new["config"], "calibrate_episodes": 40}}
+    merged = merge_other_tasks(calibrated, old, defaults=defaults)
+    assert [r["task"] for r in merged["rows"]] == ["a", "b"] and merged["config"]["calibrate_episodes"] == 40
+    assert merged["other_tasks_from"] == [{"command": "bench --tasks a", "tasks": ["a"],
+                                           "settings": {"calibrate_episodes": 20}}]
+    # a third run at 40 keeps that record; one back at 20 drops it
+    third = {**calibrated, "command": "bench --tasks c", "config": {**calibrated["config"], "tasks": ["c"]},
+             "rows": [{"task": "c"}]}
+    assert merge_other_tasks(third, merged, defaults=defaults)["other_tasks_from"] == [
+        {"command": "bench --tasks a", "tasks": ["a"], "settings": {"calibrate_episodes": 20}},
+        {"command": "bench --tasks b", "tasks": ["b"]}]
+    back = {**third, "config": {**third["config"], "calibrate_episodes": 20}}
+    assert merge_other_tasks(back, merged, defaults=defaults)["other_tasks_from"] == [
+        {"command": "bench --tasks a", "tasks": ["a"]},
+        {"command": "bench --tasks b", "tasks": ["b"], "settings": {"calibrate_episodes": 40}}]
 
 
 def test_a_report_of_other_weights_is_stale_and_one_without_any_is_accepted(tmp_path):

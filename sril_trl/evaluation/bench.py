@@ -236,13 +236,29 @@ def _offload_kwargs(cfg: BenchConfig, task: str, mode: str, run: Path, gains: Se
     return with_calibration(explicit, run, task, gains)
 
 
+def _calibration_differs(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> list[str]:
+    """How ``run``'s saved calibration for ``gains`` was made otherwise than the bench asks (empty: as asked,
+    or none saved)."""
+    from sril_trl.evaluation.calibrate import calibration_differs, load_calibration
+
+    if load_calibration(run, task, gains) is None:
+        return []
+    return calibration_differs(run, gains, episodes=cfg.calibrate_episodes, cots=cfg.calibrate_cots,
+                               max_steps=store.episode_limit(task, cfg.max_steps))
+
+
 def _calibrate(cfg: BenchConfig, task: str, run: Path, gains: ServoGains) -> None:
+    """Calibrate ``run`` for ``gains`` unless it was, with the bench's calibration episodes, COTs and limit."""
     from sril_trl.evaluation.calibrate import calibrate, load_calibration
     from sril_trl.modules import load_policy
 
-    if load_calibration(run, task, gains) is None:
-        calibrate(load_policy(run, task=task), task, run=run, cots=cfg.calibrate_cots,
-                  episodes=cfg.calibrate_episodes, gains=gains, workers=cfg.workers, max_steps=cfg.max_steps)
+    if load_calibration(run, task, gains) is not None:
+        differs = _calibration_differs(cfg, task, run, gains)
+        if not differs:
+            return
+        logger.info("%s on %s was calibrated with %s: calibrating again", run, gains.name, ", ".join(differs))
+    calibrate(load_policy(run, task=task), task, run=run, cots=cfg.calibrate_cots,
+              episodes=cfg.calibrate_episodes, gains=gains, workers=cfg.workers, max_steps=cfg.max_steps)
 
 
 def _parse_gains(values) -> list[ServoGains]:
@@ -288,6 +304,14 @@ def _settings(cfg: BenchConfig, task: str, variant: str, run: Path, gains: Servo
                                calibration=cfg.calibrate)
 
 
+def _ran_with_calibration(cfg: BenchConfig, task: str, mode: str, run: Path, gains: ServoGains, report: dict) -> bool:
+    """Whether a cached offloading ``report`` ran with the COT and MCOD that ``run``'s calibration holds now
+    (a checkpoint calibrated again since is evaluated again); True for other rows, or with no calibration here."""
+    wanted = _offload_kwargs(cfg, task, mode, run, gains)
+    ran = report.get("offload") or {}
+    return all(ran.get(k) == wanted[k] for k in ("cot", "mcod") if k in wanted)
+
+
 def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
     from sril_trl.evaluation.api import evaluate
     from sril_trl.modules import load_policy
@@ -297,7 +321,7 @@ def _evaluate_row(cfg, task, variant, seed, run, gains, result_file) -> dict:
     policy = load_policy(run, task=task)
     cached = store.cached_report(result_file, settings, legacy=True, stale="evaluate",
                                  weights=distributed.fingerprint(policy))
-    if cached is not None:
+    if cached is not None and _ran_with_calibration(cfg, task, mode, run, gains, cached):
         return cached
     report = evaluate(policy, task, mode, episodes=cfg.episodes, seed=cfg.eval_seed, gains=gains,
                       max_steps=cfg.max_steps, workers=cfg.workers, **_offload_kwargs(cfg, task, mode, run, gains))
@@ -404,16 +428,23 @@ def _row_checkpoint(cfg: BenchConfig, task: str, variant: str, seed: int, method
 
 
 def _cached_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[tuple[tuple, dict | None]]:
-    """Every planned row of ``task`` with its cached evaluation (None: not evaluated yet); a cached evaluation
-    made with other settings is refused here, before anything is trained."""
+    """Every planned row of ``task`` with its cached evaluation (None: not evaluated yet, or an offloading row
+    whose checkpoint was calibrated otherwise than asked); a cached evaluation made with other settings is
+    refused here, before anything is trained."""
     out, weights = [], {}
     for row in _planned_rows(cfg, task, all_gains, sril_gains):
         variant, seed, method, gains, data_gains = row
         run = _row_checkpoint(cfg, task, variant, seed, method, data_gains)
         if run not in weights:
             weights[run] = _trained_weights(run)
-        out.append((row, store.cached_report(_result_file(cfg, task, *row), _settings(cfg, task, variant, run, gains),
-                                             legacy=True, stale="evaluate", weights=weights[run])))
+        report = store.cached_report(_result_file(cfg, task, *row), _settings(cfg, task, variant, run, gains),
+                                     legacy=True, stale="evaluate", weights=weights[run])
+        mode = ROWS[variant][1]
+        if report is not None and cfg.calibrate and mode == "sril" and (
+                _calibration_differs(cfg, task, run, gains)
+                or not _ran_with_calibration(cfg, task, mode, run, gains, report)):
+            report = None  # its checkpoint is calibrated again first, or was since this report
+        out.append((row, report))
     return out
 
 

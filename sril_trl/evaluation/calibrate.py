@@ -34,7 +34,7 @@ from sril_trl.evaluation.api import evaluate
 from sril_trl.evaluation.rollout import policy_gains
 
 __all__ = ["VALIDATION_SEED", "DEFAULT_COTS", "CALIBRATION_FILE", "choose", "calibrate", "calibration_path",
-           "load_calibration", "with_calibration"]
+           "calibration_differs", "load_calibration", "with_calibration"]
 
 logger = logging.getLogger(__name__)
 
@@ -152,6 +152,42 @@ def load_calibration(run: str | Path, task: str, gains=None) -> dict | None:
                     saved.get("gains"), task)
         return None
     return {"cot": saved["cot"], "mcod": saved["mcod"]}
+
+
+def calibration_differs(run: str | Path, gains=None, *, episodes: int, cots: Sequence[float],
+                        seed: int = VALIDATION_SEED, max_steps: int | None = None) -> list[str]:
+    """How the saved calibration of ``run`` for ``gains`` was made otherwise than asked: a list such as
+    ``["episodes 20 (asked: 50)"]``, empty when it was made with these ``episodes``, ``cots`` (COT 1.0 counts as
+    always tried), first ``seed`` and episode limit ``max_steps`` (``None``: not checked), or when none is saved.
+    A setting the file does not record (written before it was recorded) is not checked.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> from sril_trl.envs import ServoGains
+        >>> from sril_trl.evaluation.calibrate import calibration_differs
+        >>> run = Path(tempfile.mkdtemp())
+        >>> saved = {"task": "transfer_cube", "gains": ServoGains.resolve("stock").to_dict(), "cot": 0.7, "mcod": 10,
+        ...          "episodes": 20, "seeds": [200000, 200019], "max_steps": 400, "sweep": [{"cot": 1.0}, {"cot": 0.7}]}
+        >>> _ = (run / "calibration.json").write_text(json.dumps(saved))
+        >>> calibration_differs(run, episodes=20, cots=[0.7], max_steps=400)
+        []
+        >>> calibration_differs(run, episodes=50, cots=[0.7, 0.5])
+        ['episodes 20 (asked: 50)', 'COTs [0.7, 1.0] (asked: [0.5, 0.7, 1.0])']
+    """
+    path = calibration_path(run, gains)
+    if not path.exists():
+        return []
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    made = {"episodes": saved.get("episodes"), "COTs": sorted({float(e["cot"]) for e in saved.get("sweep", [])}),
+            "first seed": (saved.get("seeds") or [None])[0], "episode limit": saved.get("max_steps")}
+    asked = {"episodes": episodes, "COTs": sorted({1.0, *map(float, cots)}), "first seed": seed,
+             "episode limit": max_steps}
+    return [f"{name} {made[name]} (asked: {value})" for name, value in asked.items()
+            if value is not None and made[name] not in (None, [], value)]  # None, []: not recorded then
 
 
 def with_calibration(offload: dict, run: str | Path, task: str, gains=None) -> dict:

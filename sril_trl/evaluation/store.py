@@ -221,14 +221,19 @@ EXECUTION_FIELDS = ("tasks", "workers", "train_jobs", "root", "cache")
 #: config fields that only add rows, each labelled with its value (a downsample method's rows name it): a run
 #: that adds one for its tasks is still the same benchmark as the summary of the other tasks
 ROW_FIELDS = ("downsample",)
+#: config fields that decide only how each checkpoint's COT is chosen on validation seeds: a run that changes
+#: them for its tasks is still the same benchmark, and ``other_tasks_from`` records the values of the tasks
+#: whose rows it keeps
+CALIBRATION_FIELDS = ("calibrate_episodes", "calibrate_cots")
 
 
 def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | None = None) -> dict:
     """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
-    are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS` and :data:`ROW_FIELDS`), so a bench
-    run one task at a time keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all,
+    are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`, :data:`ROW_FIELDS` and
+    :data:`CALIBRATION_FIELDS`), so a bench run one task at a time keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all,
     ``config["downsample"]`` every method of the two (each row names its own), and ``"other_tasks_from"`` the
-    earlier commands whose rows it keeps. A previous summary of another configuration is replaced, with a
+    earlier commands whose rows it keeps (with ``"settings"``: the calibration settings of those rows where they
+    are not the merged config's). A previous summary of another configuration is replaced, with a
     warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs lacks
     (a summary written before the setting existed) counts as its value in ``defaults``.
 
@@ -241,6 +246,9 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
         >>> newer = {**new, "config": {**new["config"], "phase": {}}}  # a setting added since ``old``
         >>> [r["task"] for r in merge_other_tasks(newer, old, defaults={"phase": {}})["rows"]]
         ['a', 'b']
+        >>> calibrated = {**new, "config": {**new["config"], "calibrate_episodes": 50}}  # b calibrated on 50
+        >>> merge_other_tasks(calibrated, {**old, "config": {**old["config"], "calibrate_episodes": 20}})["other_tasks_from"]
+        [{'command': 'bench --tasks a', 'tasks': ['a'], 'settings': {'calibrate_episodes': 20}}]
         >>> more = {**new, "config": {**new["config"], "downsample": ["stride3", "gripper2-5"]}}  # a method for b
         >>> merge_other_tasks(more, {**old, "config": {**old["config"], "downsample": ["stride3"]}})["config"]
         {'tasks': ['a', 'b'], 'steps': 3, 'downsample': ['stride3', 'gripper2-5']}
@@ -254,20 +262,28 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
     other_tasks = list(dict.fromkeys(r["task"] for r in kept))
     defaults = defaults or {}
     new_config, old_config = summary["config"], previous.get("config", {})
-    differ = sorted(k for k in set(new_config) | set(old_config) if k not in EXECUTION_FIELDS + ROW_FIELDS
-                    and new_config.get(k, defaults.get(k)) != old_config.get(k, defaults.get(k)))
+    value = lambda config, k: config.get(k, defaults.get(k))  # noqa: E731
+    differ = sorted(k for k in set(new_config) | set(old_config)
+                    if k not in EXECUTION_FIELDS + ROW_FIELDS + CALIBRATION_FIELDS
+                    and value(new_config, k) != value(old_config, k))
     if differ:
         logger.warning("the previous summary.json (tasks %s) was made with other settings (%s): its rows are "
                        "replaced; rerun those tasks with this configuration to keep them", other_tasks,
                        ", ".join(differ))
         return summary
-    earlier = [{"command": e["command"], "tasks": [t for t in e["tasks"] if t in other_tasks]}
+    def entry(command: str, tasks: list[str], settings: dict) -> dict:
+        # the calibration settings of these rows, where they are not the merged config's
+        made = {k: settings.get(k, value(old_config, k)) for k in CALIBRATION_FIELDS}
+        differs = {k: v for k, v in made.items() if v != value(new_config, k)}
+        return {"command": command, "tasks": tasks, **({"settings": differs} if differs else {})}
+
+    earlier = [entry(e["command"], [t for t in e["tasks"] if t in other_tasks], e.get("settings", {}))
                for e in previous.get("other_tasks_from", [])]
     earlier = [e for e in earlier if e["tasks"]]
     earlier_tasks = {t for e in earlier for t in e["tasks"]}
     own = [t for t in other_tasks if t not in earlier_tasks]
     if own:
-        earlier.append({"command": previous.get("command", ""), "tasks": own})
+        earlier.append(entry(previous.get("command", ""), own, {}))
     order = [t for t in previous["config"].get("tasks", []) if t in other_tasks] + tasks
     logger.info("summary.json keeps the rows of %s from the previous run", ", ".join(other_tasks))
     rows_from = {k: list(dict.fromkeys([*(old_config.get(k) or []), *(new_config.get(k) or [])]))
@@ -287,7 +303,8 @@ def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
     atomic_write_json(summary, out / "summary.json")
     header = f"Command: `{summary['command']}`\n\n"
     for earlier in summary.get("other_tasks_from", []):
-        header += f"Rows of {', '.join(earlier['tasks'])} from: `{earlier['command']}`\n\n"
+        settings = "".join(f", {k} {v}" for k, v in earlier.get("settings", {}).items())
+        header += f"Rows of {', '.join(earlier['tasks'])} from: `{earlier['command']}`{settings and ' (' + settings[2:] + ')'}\n\n"
     header += f"Machine: {summary['machine']}\n\n"
     (out / "table.md").write_text(header + table(summary) + "\n")
     if plot is None:
