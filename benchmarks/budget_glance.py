@@ -59,8 +59,8 @@ RECORDED_SOURCES = {
                                            ("recorded_stride2", ("sril_act", "stride2", "stock"))]),
     "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
-    "bimanual_restore": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
-                                      ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
+    "bimanual_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                       ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
 }
 
 
