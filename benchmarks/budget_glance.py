@@ -1,10 +1,11 @@
 """The six tasks at their chosen training budgets, at a glance: ACT (TE) against the paper's ACT, and the fast
 row (SRIL's executor with ACT's network on every-3rd-target demos re-simulated on stiff servos) against ACT (TE).
 
-Each task's rows come from the bench run that trained it at its chosen budget: 30000 steps for the three tasks
-with a learning curve (`benchmarks/learning_curve.py`: the restore tasks' curves peak there; stack's is level
-from 10000 to 30000 on validation seeds, and its 10000-step rows, `budget10k`, are reported beside), and the
-bench's 3000 steps for the other three, where ACT (TE) is already at or above the paper's ACT. Both bars of the issue are checked per task: ACT (TE) within 10 points of
+Each task's rows come from the bench run that trained it at its chosen budget (`benchmarks/learning_curve.py`):
+30000 steps for stack and the two restore tasks (the restore tasks' curves peak there; stack's is level from
+10000 to 30000 on validation seeds, and its 10000-step rows, `budget10k`, are reported beside), 10000 for
+insertion (its curve doubles from 3000 to 10000), and the bench's 3000 steps for transfer cube and extraction,
+where ACT (TE) is already at or above the paper's ACT. Both bars of the issue are checked per task: ACT (TE) within 10 points of
 the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (TE, stock)'s robot time. Writes
 ``table.md`` and ``glance.png`` to ``--out``; nothing is trained or evaluated.
 
@@ -35,7 +36,7 @@ SOURCES = {
     "transfer_cube": ("fast_actnet", ("sril_act", "stride3", "high")),
     "bimanual_extraction": ("fast_new", ("sril_act", "stride3", "firm")),
     "bimanual_stack": ("budget30k", ("sril_act", "stride3", "firm")),
-    "bimanual_insertion": ("fast_actnet", ("sril_act", "stride3", "high")),
+    "bimanual_insertion": ("budget10k", ("sril_act", "stride3", "high")),
     "transfer_restore": ("budget30k", ("sril_act", "stride3", "firm")),
     "bimanual_restore": ("budget30k", ("sril_act", "stride3", "firm")),
 }

@@ -51,7 +51,7 @@ def test_both_bars_by_hand():
             "`fast_actnet` (stride3, high; 2 x 50 episodes) |") in table
     assert "The fast row meets its bar on 1 of 2 tasks; ACT (TE) is within 10 points" in table
     assert table.endswith("Not in the results yet: bimanual_extraction (`fast_new`), bimanual_insertion "
-                          "(`fast_actnet`), transfer_restore (`budget30k`), bimanual_restore (`budget30k`).\n")
+                          "(`budget10k`), transfer_restore (`budget30k`), bimanual_restore (`budget30k`).\n")
 
 
 def test_the_time_bar_counts_too():

@@ -149,6 +149,13 @@ def test_a_setting_added_since_the_previous_summary_counts_as_its_default():
     assert merge_other_tasks(third, merged, defaults=defaults)["other_tasks_from"] == [
         {"command": "bench --tasks a", "tasks": ["a"], "settings": {"calibrate_episodes": 20}},
         {"command": "bench --tasks b", "tasks": ["b"]}]
+    # b run on other servos (stack on firm, insertion on high): its rows name their servos; both kept
+    servos = {**new, "config": {**new["config"], "gains": ["stock", "high"], "sril_gains": ["high"]}}
+    before = {**old, "config": {**old["config"], "gains": ["stock", "firm"], "sril_gains": ["firm"]}}
+    merged_servos = merge_other_tasks(servos, before, defaults=defaults)
+    assert [r["task"] for r in merged_servos["rows"]] == ["a", "b"]
+    assert (merged_servos["config"]["gains"], merged_servos["config"]["sril_gains"]) == (
+        ["stock", "firm", "high"], ["firm", "high"])
     back = {**third, "config": {**third["config"], "calibrate_episodes": 20}}
     assert merge_other_tasks(back, merged, defaults=defaults)["other_tasks_from"] == [
         {"command": "bench --tasks a", "tasks": ["a"]},

@@ -218,9 +218,9 @@ def run_summary(command: str, cfg, rows: list[dict]) -> dict:
 #: config fields that say where and how a bench ran, not what it measured: a summary of other tasks made with
 #: other values of these is still the same benchmark
 EXECUTION_FIELDS = ("tasks", "workers", "train_jobs", "root", "cache")
-#: config fields that only add rows, each labelled with its value (a downsample method's rows name it): a run
-#: that adds one for its tasks is still the same benchmark as the summary of the other tasks
-ROW_FIELDS = ("downsample",)
+#: config fields that only add rows, each labelled with its value (a downsample method's rows name it, and a
+#: row its servos): a run that adds one for its tasks is still the same benchmark as the summary of the other tasks
+ROW_FIELDS = ("downsample", "gains", "sril_gains")
 #: config fields that decide only how each checkpoint's COT is chosen on validation seeds: a run that changes
 #: them for its tasks is still the same benchmark, and ``other_tasks_from`` records the values of the tasks
 #: whose rows it keeps
@@ -231,7 +231,7 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
     """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
     are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`, :data:`ROW_FIELDS` and
     :data:`CALIBRATION_FIELDS`), so a bench run one task at a time keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all,
-    ``config["downsample"]`` every method of the two (each row names its own), and ``"other_tasks_from"`` the
+    ``config["downsample"]``, ``["gains"]`` and ``["sril_gains"]`` every value of the two (each row names its own), and ``"other_tasks_from"`` the
     earlier commands whose rows it keeps (with ``"settings"``: the calibration settings of those rows where they
     are not the merged config's). A previous summary of another configuration is replaced, with a
     warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs lacks
