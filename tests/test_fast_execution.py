@@ -346,7 +346,8 @@ def test_bench_calibrates_again_when_asked_for_other_calibration_settings(tmp_pa
     assert json.loads(path.read_text())["wall_s"] == first["wall_s"]
     summary = run_bench(BenchConfig(**{**cfg.__dict__, "calibrate_episodes": 2, "calibrate_cots": [0.7]}))
     again = json.loads(path.read_text())
-    assert (again["episodes"], again["seeds"], [e["cot"] for e in again["sweep"]]) == (2, [200_000, 200_001], [1.0, 0.7])
+    assert (again["episodes"], again["seeds"]) == (2, [200_000, 200_001])
+    assert [e["cot"] for e in again["sweep"]] == [1.0, 0.7]
     assert summary["rows"][-1]["offload"]["cot"] == again["cot"], (summary["rows"], again)
 
 

@@ -230,10 +230,10 @@ CALIBRATION_FIELDS = ("calibrate_episodes", "calibrate_cots")
 def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | None = None) -> dict:
     """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
     are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`, :data:`ROW_FIELDS` and
-    :data:`CALIBRATION_FIELDS`), so a bench run one task at a time keeps every task's rows. The merged summary's ``config["tasks"]`` lists them all,
-    ``config["downsample"]``, ``["gains"]`` and ``["sril_gains"]`` every value of the two (each row names its own), and ``"other_tasks_from"`` the
-    earlier commands whose rows it keeps (with ``"settings"``: the calibration settings of those rows where they
-    are not the merged config's). A previous summary of another configuration is replaced, with a
+    :data:`CALIBRATION_FIELDS`), so a bench run one task at a time keeps every task's rows. The merged summary's
+    ``config["tasks"]`` lists them all, ``config["downsample"]``, ``["gains"]`` and ``["sril_gains"]`` every value
+    of the two (each row names its own), and ``"other_tasks_from"`` the earlier commands whose rows it keeps (with
+    ``"settings"``: the calibration settings of those rows where they are not the merged config's). A previous summary of another configuration is replaced, with a
     warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs lacks
     (a summary written before the setting existed) counts as its value in ``defaults``.
 
@@ -247,7 +247,8 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
         >>> [r["task"] for r in merge_other_tasks(newer, old, defaults={"phase": {}})["rows"]]
         ['a', 'b']
         >>> calibrated = {**new, "config": {**new["config"], "calibrate_episodes": 50}}  # b calibrated on 50
-        >>> merge_other_tasks(calibrated, {**old, "config": {**old["config"], "calibrate_episodes": 20}})["other_tasks_from"]
+        >>> at_20 = {**old, "config": {**old["config"], "calibrate_episodes": 20}}
+        >>> merge_other_tasks(calibrated, at_20)["other_tasks_from"]
         [{'command': 'bench --tasks a', 'tasks': ['a'], 'settings': {'calibrate_episodes': 20}}]
         >>> more = {**new, "config": {**new["config"], "downsample": ["stride3", "gripper2-5"]}}  # a method for b
         >>> merge_other_tasks(more, {**old, "config": {**old["config"], "downsample": ["stride3"]}})["config"]
@@ -303,8 +304,9 @@ def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
     atomic_write_json(summary, out / "summary.json")
     header = f"Command: `{summary['command']}`\n\n"
     for earlier in summary.get("other_tasks_from", []):
-        settings = "".join(f", {k} {v}" for k, v in earlier.get("settings", {}).items())
-        header += f"Rows of {', '.join(earlier['tasks'])} from: `{earlier['command']}`{settings and ' (' + settings[2:] + ')'}\n\n"
+        settings = ", ".join(f"{k} {v}" for k, v in earlier.get("settings", {}).items())
+        header += f"Rows of {', '.join(earlier['tasks'])} from: `{earlier['command']}`"
+        header += f" ({settings})\n\n" if settings else "\n\n"
     header += f"Machine: {summary['machine']}\n\n"
     (out / "table.md").write_text(header + table(summary) + "\n")
     if plot is None:
