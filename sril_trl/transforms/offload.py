@@ -84,6 +84,10 @@ from sril_trl.transforms.substeps import flat, leaf, run_sub_steps, sub_step_fn
 __all__ = ["SRILOffload", "OffloadConfig", "episode_totals", "DIAG_KEY"]
 
 
+#: per mode, the settings it never reads (see the table of modes in :class:`SRILOffload`)
+_UNUSED_SETTINGS = {"sril": (), "act_te": ("cot", "mced", "mcod"), "act_chunk": ("m", "cot", "mced", "mcod")}
+
+
 class _Plan(NamedTuple):
     """What the inverse pass decided for one outer step (read back by ``_step``)."""
 
@@ -346,8 +350,18 @@ class SRILOffload(Transform):
 
     @property
     def config(self) -> dict:
-        """The effective settings (mode presets resolved)."""
-        return {
+        """The effective settings (mode presets resolved); a setting the mode never uses is ``None`` (``act_te``
+        never offloads, so its report holds no COT that a reader could take for the one it ran with).
+
+        Examples:
+            >>> modes = ("sril", "act_te", "act_chunk")
+            >>> [SRILOffload(chunk_size=10, mode=mode, cot=0.5).config["cot"] for mode in modes]
+            [0.5, None, None]
+            >>> [SRILOffload(chunk_size=10, mode=mode).config["m"] for mode in modes]
+            [-0.01, -0.01, None]
+        """
+        unused = _UNUSED_SETTINGS[self.mode]
+        settings = {
             "mode": self.mode,
             "chunk_size": self.chunk_size,
             "action_dim": self.action_dim,
@@ -360,6 +374,7 @@ class SRILOffload(Transform):
             "delay": self.delay,
             "execution": self.execution,
         }
+        return {k: None if k in unused else v for k, v in settings.items()}
 
     def __repr__(self) -> str:
         args = ", ".join(f"{k}={v!r}" for k, v in self.config.items())
