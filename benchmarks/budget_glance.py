@@ -18,6 +18,10 @@ on the same raw demos and evaluation seeds, at the same training budget (checked
     python benchmarks/budget_glance.py
     python benchmarks/budget_glance.py --source bimanual_stack=budget10k
     python benchmarks/budget_glance.py --recorded
+
+A source written ``A+B`` pools the rows of two bench runs of one protocol that trained other seeds (e.g. a third
+training seed run later under another name): every setting but the seeds, the tasks and the rows each adds must
+be equal, and no (task, row, seed) may be in both.
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ import json
 import sys
 from pathlib import Path
 
+from sril_trl.evaluation.store import EXECUTION_FIELDS, ROW_FIELDS
 from sril_trl.evaluation.table1 import PAPER_TABLE_I, PAPER_TASKS, pooled_cells
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,6 +68,57 @@ RECORDED_SOURCES = {
     "bimanual_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
 }
+
+
+#: config fields two pooled runs may differ in: where and how they ran, the rows each adds, its seeds and name
+POOL_FREE_FIELDS = EXECUTION_FIELDS + ROW_FIELDS + ("train_seeds", "name")
+
+
+def pool_summaries(parts: dict[str, dict]) -> dict:
+    """One summary of bench runs (name -> summary.json) that differ only in :data:`POOL_FREE_FIELDS`: their rows
+    together, the first's config with every training seed; ``ValueError`` names a setting that differs or a row
+    that two of them hold.
+
+    Examples:
+        >>> def bench(seeds, steps=30000):
+        ...     return {"config": {"steps": steps, "train_seeds": seeds},
+        ...             "rows": [{"task": "t", "variant": "v", "train_seed": s} for s in seeds]}
+        >>> a, b = bench([0, 1]), bench([2])
+        >>> pooled = pool_summaries({"a": a, "b": b})
+        >>> pooled["config"]["train_seeds"], [r["train_seed"] for r in pooled["rows"]]
+        ([0, 1, 2], [0, 1, 2])
+        >>> pool_summaries({"a": a, "c": bench([2], steps=10000)})
+        Traceback (most recent call last):
+        ...
+        ValueError: a and c differ in steps (30000 vs 10000): they are not one protocol to pool
+    """
+    (first, base), *others = parts.items()
+    rows, seen = [], {}
+    for name, summary in parts.items():
+        for k in sorted(set(base["config"]) | set(summary["config"])):
+            if k not in POOL_FREE_FIELDS and base["config"].get(k) != summary["config"].get(k):
+                raise ValueError(f"{first} and {name} differ in {k} ({base['config'].get(k)!r} vs "
+                                 f"{summary['config'].get(k)!r}): they are not one protocol to pool")
+        for r in summary["rows"]:
+            key = (r["task"], r["variant"], r.get("downsample"), r.get("gains"), r.get("train_seed"))
+            if key in seen:
+                raise ValueError(f"{seen[key]} and {name} both hold {key}: a pool takes each seed from one run")
+            seen[key] = name
+            rows.append(r)
+    seeds = sorted({s for summary in parts.values() for s in summary["config"].get("train_seeds", [])})
+    return {"config": {**base["config"], "train_seeds": seeds}, "rows": rows, "pooled_from": list(parts)}
+
+
+def load_summaries(results: Path, folders) -> dict[str, dict]:
+    """folder -> summary.json for the ``folders`` under ``results`` that exist; ``A+B`` is :func:`pool_summaries`
+    of ``A`` and ``B`` when both exist."""
+    out = {}
+    for folder in dict.fromkeys(folders):
+        paths = [results / part / "summary.json" for part in folder.split("+")]
+        if all(p.is_file() for p in paths):
+            parts = {p.parent.name: json.loads(p.read_text()) for p in paths}
+            out[folder] = pool_summaries(parts) if len(parts) > 1 else parts[folder]
+    return out
 
 
 def glance_rows(summaries: dict[str, dict], sources: dict = SOURCES) -> list[dict]:
@@ -255,12 +311,8 @@ def main(argv=None) -> int:
                   file=sys.stderr)
             return 2
         sources[task] = (folder, sources[task][1])
-    summaries = {}
-    for folder in dict.fromkeys(f for f, _ in sources.values()):
-        path = args.results / folder / "summary.json"
-        if path.is_file():
-            summaries[folder] = json.loads(path.read_text())
     try:
+        summaries = load_summaries(args.results, (f for f, _ in sources.values()))
         rows = glance_rows(summaries, sources)
     except ValueError as err:
         print(f"budget_glance: {err}", file=sys.stderr)
@@ -274,10 +326,9 @@ def main(argv=None) -> int:
 
 def _main_recorded(args) -> int:
     out = args.out if args.out != RESULTS / "budget_glance" else args.results / "recorded_glance"
-    folders = {f for act, entries in RECORDED_SOURCES.values() for f in [act] + [e[0] for e in entries]}
-    summaries = {f: json.loads((args.results / f / "summary.json").read_text()) for f in sorted(folders)
-                 if (args.results / f / "summary.json").is_file()}
+    folders = sorted({f for act, entries in RECORDED_SOURCES.values() for f in [act] + [e[0] for e in entries]})
     try:
+        summaries = load_summaries(args.results, folders)
         rows = recorded_rows(summaries)
     except ValueError as err:
         print(f"budget_glance: {err}", file=sys.stderr)

@@ -122,3 +122,23 @@ def test_recorded_rows_need_one_budget(tmp_path, capsys):
     assert glance.main(["--recorded", "--results", str(tmp_path)]) == 2
     assert capsys.readouterr().err == ("budget_glance: bimanual_stack: recorded30k trained 3000 steps and budget30k "
                                        "30000 steps; a ratio needs one budget\n")
+
+
+def test_a_third_seed_from_another_run_is_pooled(tmp_path, capsys):
+    third = summary(30000, [row("bimanual_stack", "act_te", "none", "stock", 2, 0.94, 7.6, STACK),
+                            row("bimanual_stack", "sril_act", "stride3", "firm", 2, 0.70, 2.2, STACK)])
+    for name, data in (("budget30k", SUMMARIES["budget30k"]), ("stack_seed2", third)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "summary.json").write_text(json.dumps(data))
+    sources = {"bimanual_stack": ("budget30k+stack_seed2", ("sril_act", "stride3", "firm"))}
+    (stack,) = glance.glance_rows(glance.load_summaries(tmp_path, ["budget30k+stack_seed2"]), sources)
+    # ACT (TE) (38 + 41 + 47) / 150 = 84% in (7.8 + 8.0 + 7.6) / 3 = 7.8 s; the fast row (14 + 9 + 35) / 150
+    assert (stack["seeds"], stack["episodes"], stack["act"], stack["fast_success"]) == (3, 150, 0.84, 58 / 150)
+    assert stack["act_time"] == pytest.approx(7.8) and stack["fast_time"] == pytest.approx((2.5 + 2.5 + 2.2) / 3)
+    assert "`budget30k+stack_seed2` (stride3, firm; 3 x 50 episodes)" in glance.glance_table([stack], sources)
+    # a seed both runs hold is one line, not a double count
+    (tmp_path / "stack_seed2" / "summary.json").write_text(json.dumps(SUMMARIES["budget30k"]))
+    assert glance.main(["--results", str(tmp_path), "--out", str(tmp_path / "out"),
+                        "--source", "bimanual_stack=budget30k+stack_seed2"]) == 2
+    assert capsys.readouterr().err == ("budget_glance: budget30k and stack_seed2 both hold ('bimanual_stack', "
+                                       "'act_te', 'none', 'stock', 0): a pool takes each seed from one run\n")
