@@ -125,7 +125,7 @@ def test_a_downsample_method_added_for_one_task_keeps_the_other_tasks_rows():
 
 
 def test_a_setting_added_since_the_previous_summary_counts_as_its_default():
-    from sril_trl.evaluation.bench import BenchConfig, _config_defaults
+    from sril_trl.evaluation.bench_config import BenchConfig, config_defaults as _config_defaults
     from sril_trl.evaluation.store import merge_other_tasks, run_summary
 
     defaults = _config_defaults()
