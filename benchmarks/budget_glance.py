@@ -3,7 +3,8 @@ row (SRIL's executor with ACT's network on every-3rd-target demos re-simulated o
 
 Each task's rows come from the bench run that trained it at its chosen budget (`benchmarks/learning_curve.py`):
 30000 steps for stack and the two restore tasks (the restore tasks' curves peak there; stack's is level from
-10000 to 30000 on validation seeds, and its 10000-step rows, `budget10k`, are reported beside), 10000 for
+10000 to 30000 on validation seeds, and its 10000-step rows, `budget10k`, are reported beside; its third training seed
+is `stack_seed2`'s, pooled), 10000 for
 insertion (its curve doubles from 3000 to 10000), and the bench's 3000 steps for transfer cube and extraction,
 where ACT (TE) is already at or above the paper's ACT. Both bars of the issue are checked per task: ACT (TE) within 10 points of
 the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (TE, stock)'s robot time. Writes
@@ -40,7 +41,7 @@ ACT_TE = ("act_te", "none", "stock")
 SOURCES = {
     "transfer_cube": ("fast_actnet", ("sril_act", "stride3", "high")),
     "bimanual_extraction": ("fast_new", ("sril_act", "stride3", "firm")),
-    "bimanual_stack": ("budget30k", ("sril_act", "stride3", "firm")),
+    "bimanual_stack": ("budget30k+stack_seed2", ("sril_act", "stride3", "firm")),  # a third training seed
     "bimanual_insertion": ("budget10k", ("sril_act", "stride3", "high")),
     "transfer_restore": ("budget30k", ("sril_act", "stride3", "firm")),
     "bimanual_restore": ("budget30k", ("sril_act", "stride3", "firm")),
@@ -316,6 +317,9 @@ def main(argv=None) -> int:
         rows = glance_rows(summaries, sources)
     except ValueError as err:
         print(f"budget_glance: {err}", file=sys.stderr)
+        return 2
+    if not rows:
+        print(f"budget_glance: no task's rows under {args.results}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "table.md").write_text(glance_table(rows, sources))

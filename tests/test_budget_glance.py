@@ -35,8 +35,12 @@ SUMMARIES = {
 }
 
 
+#: the committed sources with stack's two-seed run (the committed glance pools a third seed into it)
+SOURCES = {**glance.SOURCES, "bimanual_stack": ("budget30k", glance.SOURCES["bimanual_stack"][1])}
+
+
 def test_both_bars_by_hand():
-    rows = glance.glance_rows(SUMMARIES)
+    rows = glance.glance_rows(SUMMARIES, SOURCES)
     assert [r["task"] for r in rows] == ["transfer_cube", "bimanual_stack"]  # the paper's order, absent tasks left out
     tc, stack = rows
     # transfer cube: ACT (TE) (45 + 47) / 100, the fast row (48 + 46) / 100 in 1.4 s of (4.0 + 4.4) / 2
@@ -46,7 +50,7 @@ def test_both_bars_by_hand():
     # stack: 79% is more than 10 points under the paper's 92.59%; 23% is far under 79% - 3
     assert (stack["act"], stack["fast_success"], stack["steps"]) == (0.79, 0.23, 30000)
     assert not stack["baseline_met"] and not stack["fast_met"]
-    table = glance.glance_table(rows)
+    table = glance.glance_table(rows, SOURCES)
     assert ("| Cube Transfer | 3000 | 92% | 85%-96% | 94% | yes | 94% | 88%-97% | 1.40 s / 4.20 s | 0.33x | yes | "
             "`fast_actnet` (stride3, high; 2 x 50 episodes) |") in table
     assert "The fast row meets its bar on 1 of 2 tasks; ACT (TE) is within 10 points" in table
@@ -59,7 +63,7 @@ def test_the_time_bar_counts_too():
     for r in slow["fast_actnet"]["rows"]:
         if r["variant"] == "sril_act":
             r["robot_time_s"] = 1.5  # 1.5 / 4.2 = 0.357x: over 0.35x at equal success
-    assert not glance.glance_rows(slow)[0]["fast_met"]
+    assert not glance.glance_rows(slow, SOURCES)[0]["fast_met"]
 
 
 def test_a_missing_row_and_a_bad_source_are_one_line(tmp_path, capsys):
@@ -67,9 +71,12 @@ def test_a_missing_row_and_a_bad_source_are_one_line(tmp_path, capsys):
     folder.mkdir()
     rows = [r for r in SUMMARIES["budget30k"]["rows"] if r["variant"] == "act_te"]
     (folder / "summary.json").write_text(json.dumps(summary(30000, rows)))
-    assert glance.main(["--results", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    assert glance.main(["--results", str(tmp_path), "--out", str(tmp_path / "out"),
+                        "--source", "bimanual_stack=budget30k"]) == 2
     assert capsys.readouterr().err == ("budget_glance: budget30k/summary.json has no ('sril_act', 'stride3', 'firm') "
                                        "row of bimanual_stack\n")
+    assert glance.main(["--results", str(tmp_path / "empty"), "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err == f"budget_glance: no task's rows under {tmp_path / 'empty'}\n"
     assert glance.main(["--source", "stack=budget10k"]) == 2
     assert capsys.readouterr().err.startswith("budget_glance: --source 'stack=budget10k' must be TASK=FOLDER with "
                                               "TASK one of transfer_cube, ")
