@@ -93,7 +93,7 @@ def pool_summaries(parts: dict[str, dict]) -> dict:
         ...
         ValueError: a and c differ in steps (30000 vs 10000): they are not one protocol to pool
     """
-    (first, base), *others = parts.items()
+    first, base = next(iter(parts.items()))
     rows, seen = [], {}
     for name, summary in parts.items():
         for k in sorted(set(base["config"]) | set(summary["config"])):
@@ -106,8 +106,11 @@ def pool_summaries(parts: dict[str, dict]) -> dict:
                 raise ValueError(f"{seen[key]} and {name} both hold {key}: a pool takes each seed from one run")
             seen[key] = name
             rows.append(r)
-    seeds = sorted({s for summary in parts.values() for s in summary["config"].get("train_seeds", [])})
-    return {"config": {**base["config"], "train_seeds": seeds}, "rows": rows, "pooled_from": list(parts)}
+    configs = [summary["config"] for summary in parts.values()]
+    seeds = sorted({s for config in configs for s in config.get("train_seeds", [])})
+    added = {k: list(dict.fromkeys(v for config in configs for v in config.get(k) or [])) for k in ROW_FIELDS
+             if any(k in config for config in configs)}  # every row-adding value, as the bench's merge keeps them
+    return {"config": {**base["config"], **added, "train_seeds": seeds}, "rows": rows, "pooled_from": list(parts)}
 
 
 def load_summaries(results: Path, folders) -> dict[str, dict]:
