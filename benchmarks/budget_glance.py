@@ -50,8 +50,8 @@ SOURCES = {
 PAPER_GAP, SUCCESS_GAP, TIME_RATIO = 0.10, 0.03, 0.35
 #: issue 27's time bars for rows trained on recorded demos: on the servos that recorded them, and on stiffer ones
 STOCK_RATIO = 0.5
-#: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key), ...]), at the budget of the rows
-#: trained on recorded demos: 30000 steps where the chosen budget's recorded rows exist, else the bench's 3000
+#: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key), ...]), at each task's chosen budget:
+#: 30000 steps for stack and the restore tasks, 10000 for insertion, the bench's 3000 for the other two
 RECORDED_SOURCES = {
     "transfer_cube": ("fast_actnet", [("recorded", ("sril_act", "stride3", "stock")),
                                       ("recorded", ("sril_act", "stride3 recorded", "high")),
@@ -61,9 +61,8 @@ RECORDED_SOURCES = {
                                          ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
     "bimanual_stack": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                      ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
-    "bimanual_insertion": ("fast_actnet", [("recorded", ("sril_act", "stride3", "stock")),
-                                           ("recorded", ("sril_act", "stride3 recorded", "high")),
-                                           ("recorded_stride2", ("sril_act", "stride2", "stock"))]),
+    "bimanual_insertion": ("budget10k", [("recorded10k", ("sril_act", "stride3", "stock")),
+                                         ("recorded10k", ("sril_act", "stride3 recorded", "high"))]),
     "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
     "bimanual_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
