@@ -189,10 +189,14 @@ def _pids(error_dir: str) -> dict[int, int]:
     return pids
 
 
+#: the exit codes of a rank that crashed (not killed from outside): after a killed peer, a consequence
+_CRASHES = (-signal.SIGSEGV, -signal.SIGABRT, -signal.SIGBUS)
+
+
 def _first_failure(error_dir: str, failure, nproc: int) -> tuple[str, Any]:
     """What stopped a launch: ``("error", (rank, exception))``, the earliest error a rank raised by itself
     (not a lost connection to a rank that had died), else ``("died", RankDiedError)``, the rank that ended
-    without an error (a signal), else ``("error", ...)`` the earliest error at all, else ``("unknown", ...)``."""
+    without an error (a signal; one killed from outside before one that crashed, which can follow it), else ``("error", ...)`` the earliest error at all, else ``("unknown", ...)``."""
     reports = distributed.read_rank_reports(error_dir)
     exits = {int(r): f.exitcode for r, f in failure.failures.items()}  # in the order the agent saw them
     pids = _pids(error_dir)
@@ -208,7 +212,9 @@ def _first_failure(error_dir: str, failure, nproc: int) -> tuple[str, Any]:
             if peer not in reports and seen_gone.get(peer) is None:
                 seen_gone[peer] = code
     silent = [r for r in exits if r not in reports and exits[r] != 0]
-    by_agent = sorted(silent, key=lambda r: exits[r] == -signal.SIGTERM)  # stable: the agent's order
+    # stable, so the agent's order within each class: a rank's own signal, then a crash (a gloo collective can
+    # crash a rank whose peer, the store's host, was killed), then the agent's SIGTERM
+    by_agent = sorted(silent, key=lambda r: (exits[r] == -signal.SIGTERM, exits[r] in _CRASHES))
     candidates = [*seen_gone, *by_agent]
     if candidates:
         r = candidates[0]

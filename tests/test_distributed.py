@@ -371,6 +371,8 @@ def _fake_agent(codes: dict, reports: dict):
                                   "stopped"),
     ({1: -15, 0: -15}, {1: {0: None}}, "sril train: rank 0 of 2 (pid 1000) was killed by SIGTERM; the other ranks "
                                        "were stopped"),
+    # rank 0 (the store's host) killed, rank 1 crashed in its collective and the agent saw that first: rank 0
+    ({1: -11, 0: -9}, {}, "sril train: rank 0 of 2 (pid 1000) was killed by SIGKILL; the other ranks were stopped"),
     # a rank's own error, printed by it as one line (exit 2): nothing more
     ({1: 2, 0: -15}, {1: None}, None),
 ])
