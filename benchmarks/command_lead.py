@@ -22,6 +22,7 @@ import platform
 
 import torch
 
+from sril_trl.envs import ServoGains
 from sril_trl.evaluation.calibrate import with_calibration
 from sril_trl.evaluation.metrics import wilson_interval
 from sril_trl.evaluation.rollout import TimedPolicy, make_eval_env, run_episode
@@ -32,14 +33,17 @@ from sril_trl.transforms.settle import ARM_DIMS
 
 
 
-def evaluate_with(run: str, task: str, gains: str, transform, episodes: int, seed: int) -> dict:
-    """Validation episodes of a checkpoint's ``sril`` execution (its calibrated COT/MCOD on ``gains``) with
-    ``transform`` under the offload (nearer the base env, so it sees every executed command). Steps count
-    every control step the robot ran (a transform's own held steps, ``("settle", "held")``, included)."""
+def evaluate_with(run: str, task: str, gains, transform, episodes: int, seed: int,
+                  calibration_gains=None) -> dict:
+    """Validation episodes of a checkpoint's ``sril`` execution (its calibrated COT/MCOD on
+    ``calibration_gains``, default ``gains``) with ``transform`` (``None``: none) under the offload (nearer the
+    base env, so it sees every executed command). Steps count every control step the robot ran (a
+    transform's own held steps, ``("settle", "held")``, included)."""
     policy = load_policy(run, task=task).eval()
-    offload = with_calibration({}, run, task, gains)
+    offload = with_calibration({}, run, task, gains if calibration_gains is None else calibration_gains)
     env = make_eval_env(policy, task, "sril", gains=gains, **offload)
-    env.insert_transform(0, transform)
+    if transform is not None:
+        env.insert_transform(0, transform)
     timed = TimedPolicy(policy)
     results, held = [], []
     for i in range(episodes):
@@ -49,7 +53,7 @@ def evaluate_with(run: str, task: str, gains: str, transform, episodes: int, see
         held.append(int(extra.reshape(-1)[-1]) if extra is not None else 0)
     env.close()
     wins = [(r, h) for r, h in zip(results, held) if r.success]
-    return {"run": run, "gains": gains, "episodes": episodes,
+    return {"run": run, "gains": ServoGains.resolve(gains).to_dict(), "episodes": episodes,
             "successes": len(wins), "max_stage_mean": sum(r.max_stage for r in results) / episodes,
             "steps_mean": sum(r.control_steps + h for r, h in wins) / len(wins) if wins else None,
             "held_mean": sum(h for _, h in wins) / len(wins) if wins else None,

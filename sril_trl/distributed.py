@@ -46,7 +46,7 @@ __all__ = ["DistributedError", "is_initialized", "world_size", "rank", "local_ra
            "process_group", "backend_for", "rank_device", "rank_seed", "shard", "gather_to_main", "all_gather",
            "broadcast_from_main", "run_on_main", "all_reduce_mean", "barrier", "fingerprint", "check_replicas",
            "DataParallelLoss", "picklable_error", "describe_exit", "write_rank_pid", "save_rank_report",
-           "read_rank_reports", "LAUNCH_DIR_ENV"]
+           "read_rank_reports", "process_exit", "LAUNCH_DIR_ENV"]
 
 logger = logging.getLogger(__name__)
 
@@ -215,7 +215,7 @@ def write_rank_pid(folder: str | os.PathLike) -> None:
         Path(folder, f"rank{_env_rank()}.pid").write_text(str(os.getpid()))
 
 
-def _process_exit(pid: int) -> tuple[bool, int | None]:
+def process_exit(pid: int) -> tuple[bool, int | None]:
     """(has process ``pid`` ended, its exit code if known: negative for a signal). A process that ended but
     was not reaped yet (a zombie) tells its exit status in ``/proc/PID/stat`` (Linux); one that is gone, nothing."""
     try:
@@ -247,7 +247,7 @@ def _dead_peers(folder: Path, wait: float) -> dict[int, int | None]:
     while True:
         dead = {}
         for r, pid in sorted(pids.items()):
-            ended, code = _process_exit(pid)
+            ended, code = process_exit(pid)
             if ended:
                 dead[r] = code
         if dead or time.monotonic() >= deadline or not pids:

@@ -189,16 +189,58 @@ def _pids(error_dir: str) -> dict[int, int]:
     return pids
 
 
+class _ExitWatcher:
+    """Records how, and in which order, the launched ranks end (``ended``: rank -> exit code, None if unknown,
+    in the order seen), by polling their pids (``rankR.pid`` in ``error_dir``) every ``interval`` seconds while
+    the agent runs. A rank that ended is a zombie until the agent reaps it, and its exit status can be read
+    without reaping it (:func:`~sril_trl.distributed.process_exit`). Torch's agent reports only the first
+    failure its join finds: when the store's host is killed and a peer crashes in a collective a moment later,
+    the agent may list the crash alone, and this record still names the rank killed first."""
+
+    def __init__(self, error_dir: str, nproc: int, interval: float = 0.01) -> None:
+        self.error_dir, self.nproc, self.interval = error_dir, nproc, interval
+        self.ended: dict[int, int | None] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="sril-rank-exits", daemon=True)
+
+    def _watch(self) -> None:
+        pids: dict[int, int] = {}
+        while not self._stop.wait(self.interval):
+            if len(pids) < self.nproc:  # the ranks write their pids once their process group is up
+                pids = _pids(self.error_dir)
+            for rank, pid in pids.items():
+                if rank not in self.ended:
+                    ended, code = distributed.process_exit(pid)
+                    if ended:
+                        self.ended[rank] = code
+
+    def __enter__(self) -> "_ExitWatcher":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 #: the exit codes of a rank that crashed (not killed from outside): after a killed peer, a consequence
 _CRASHES = (-signal.SIGSEGV, -signal.SIGABRT, -signal.SIGBUS)
 
 
-def _first_failure(error_dir: str, failure, nproc: int) -> tuple[str, Any]:
+def _first_failure(error_dir: str, failure, nproc: int, watched: dict[int, int | None] | None = None
+                   ) -> tuple[str, Any]:
     """What stopped a launch: ``("error", (rank, exception))``, the earliest error a rank raised by itself
     (not a lost connection to a rank that had died), else ``("died", RankDiedError)``, the rank that ended
-    without an error (a signal; one killed from outside before one that crashed, which can follow it), else ``("error", ...)`` the earliest error at all, else ``("unknown", ...)``."""
+    without an error (a signal; one killed from outside before one that crashed, which can follow it), else
+    ``("error", ...)`` the earliest error at all, else ``("unknown", ...)``. ``watched``: how the ranks ended, in
+    the order they did (:class:`_ExitWatcher`), which names the ranks the agent did not list."""
     reports = distributed.read_rank_reports(error_dir)
-    exits = {int(r): f.exitcode for r, f in failure.failures.items()}  # in the order the agent saw them
+    watched = watched or {}
+    # the order they ended in where it was seen, then the order the agent saw them in
+    order = [*watched, *(int(r) for r in failure.failures if int(r) not in watched)]
+    agent = {int(r): f.exitcode for r, f in failure.failures.items()}
+    exits = {r: agent.get(r) if agent.get(r) is not None else watched.get(r) for r in order}
+    exits = {r: code for r, code in exits.items() if code is not None}
     pids = _pids(error_dir)
     own = sorted((rep["time"], r) for r, rep in reports.items() if not rep.get("lost"))
     if own:
@@ -212,8 +254,8 @@ def _first_failure(error_dir: str, failure, nproc: int) -> tuple[str, Any]:
             if peer not in reports and seen_gone.get(peer) is None:
                 seen_gone[peer] = code
     silent = [r for r in exits if r not in reports and exits[r] != 0]
-    # stable, so the agent's order within each class: a rank's own signal, then a crash (a gloo collective can
-    # crash a rank whose peer, the store's host, was killed), then the agent's SIGTERM
+    # stable, so the order they ended in within each class: a rank's own signal, then a crash (a gloo collective
+    # can crash a rank whose peer, the store's host, was killed), then the agent's SIGTERM
     by_agent = sorted(silent, key=lambda r: (exits[r] == -signal.SIGTERM, exits[r] in _CRASHES))
     candidates = [*seen_gone, *by_agent]
     if candidates:
@@ -241,11 +283,13 @@ def launch(fn: Callable, *args, nproc: int, device="cpu", start_method: str = "s
 
     check_local_processes(nproc, device, "nproc")
     with tempfile.TemporaryDirectory(prefix="sril_launch_") as error_dir, _agent_scope():
+        watcher = _ExitWatcher(error_dir, nproc)
         try:
-            results = elastic_launch(_launch_config(nproc, start_method), _run_rank)(
-                fn, args, str(device), error_dir, start_method == "fork")
+            with watcher:
+                results = elastic_launch(_launch_config(nproc, start_method), _run_rank)(
+                    fn, args, str(device), error_dir, start_method == "fork")
         except ChildFailedError as failure:
-            kind, found = _first_failure(error_dir, failure, nproc)
+            kind, found = _first_failure(error_dir, failure, nproc, watcher.ended)
             if kind == "error":
                 raise found[1] from None
             if kind == "died":
@@ -268,11 +312,13 @@ def launch_command(argv: Sequence[str], nproc: int, device="cpu") -> int:
     check_local_processes(nproc, device)
     with tempfile.TemporaryDirectory(prefix="sril_launch_") as report_dir, _agent_scope(), \
             _environ(distributed.LAUNCH_DIR_ENV, report_dir):
+        watcher = _ExitWatcher(report_dir, nproc)
         try:
-            elastic_launch(_launch_config(nproc, "spawn"), sys.executable)("-m", "sril_trl", *argv)
+            with watcher:
+                elastic_launch(_launch_config(nproc, "spawn"), sys.executable)("-m", "sril_trl", *argv)
         except ChildFailedError as failure:
             codes = {int(r): f.exitcode for r, f in failure.failures.items()}
-            kind, found = _first_failure(report_dir, failure, nproc)
+            kind, found = _first_failure(report_dir, failure, nproc, watcher.ended)
             if kind == "died":
                 raise found from None
             if kind == "error":

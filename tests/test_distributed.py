@@ -336,11 +336,9 @@ def test_a_worker_killed_by_a_signal_is_one_error_naming_it_and_its_seeds(monkey
     start = time.monotonic()
     with pytest.raises(DistributedError) as err:
         evaluate(_policy(), "transfer_cube", "act_te", episodes=6, seed=200, workers=2, progress=False)
+    # victim 0 is the store's host: worker 1 may crash in gloo's barrier once it is gone, and torch's agent then
+    # lists only that crash; the launcher's exit watcher still names worker 0
     named = f"worker {victim} of 2 (3 episodes, {seeds}) was killed by SIGKILL"
-    if victim == 0 and survivor == "barrier" and str(err.value).startswith("worker 1 of 2"):
-        # a known race (docs/errors.md): worker 1 can crash in gloo's barrier once the store's host is gone, and
-        # torch's agent then lists only that crash, with no report of worker 0 to name it by
-        named = "worker 1 of 2 (3 episodes, seeds 201, 203, 205) was killed by SIGSEGV"
     assert str(err.value) == f"{named}; the other worker was stopped and no report was written"
     assert time.monotonic() - start < 20
 
@@ -390,3 +388,40 @@ def test_sril_train_nproc_names_the_rank_that_died_first(monkeypatch, tmp_path, 
     lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("sril")]
     assert lines == ([line] if line else [])
     assert distributed.LAUNCH_DIR_ENV not in os.environ
+
+
+def test_first_failure_names_the_rank_the_watcher_saw_end_first_when_the_agent_lists_only_a_later_crash(tmp_path):
+    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError, ProcessFailure
+
+    (tmp_path / "rank0.pid").write_text("1000")
+    (tmp_path / "rank1.pid").write_text("1001")
+    failure = ChildFailedError("sril_trl", {1: ProcessFailure(local_rank=1, pid=1001, exitcode=-11,
+                                                              error_file="/nonexistent")})
+    kind, err = launcher._first_failure(str(tmp_path), failure, 2, {0: -9, 1: -11})
+    assert (kind, str(err)) == ("died", "rank 0 of 2 (pid 1000) was killed by SIGKILL; the other ranks were stopped")
+    # without the watcher's record only the agent's crash is known
+    kind, err = launcher._first_failure(str(tmp_path), failure, 2)
+    assert str(err) == "rank 1 of 2 (pid 1001) was killed by SIGSEGV; the other ranks were stopped"
+
+
+def test_the_exit_watcher_records_how_and_in_which_order_ranks_end_before_they_are_reaped(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    sleeper = subprocess.Popen(["sleep", "30"])
+    quitter = subprocess.Popen([sys.executable, "-c", "import sys, time; time.sleep(0.5); sys.exit(3)"])
+    (tmp_path / "rank1.pid").write_text(str(sleeper.pid))
+    (tmp_path / "rank0.pid").write_text(str(quitter.pid))
+    try:
+        with launcher._ExitWatcher(str(tmp_path), 2) as watcher:
+            sleeper.kill()  # not reaped until the end: a zombie, as a rank is until the agent joins it
+            deadline = time.monotonic() + 10
+            while len(watcher.ended) < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        assert list(watcher.ended.items()) == [(1, -signal.SIGKILL), (0, 3)]
+    finally:
+        sleeper.kill()
+        quitter.kill()
+        sleeper.wait()
+        quitter.wait()
