@@ -61,6 +61,14 @@ def evaluate_with(run: str, task: str, gains, transform, episodes: int, seed: in
             "offload": offload}
 
 
+def pooled(group: list[dict], *fields: str) -> tuple:
+    """Rows of checkpoints pooled: (successes, episodes, 95% CI low, high), then each of ``fields`` (a per-row mean
+    over its successes, such as ``"steps_mean"``) averaged over all the successes (None where none)."""
+    wins, n = sum(r["successes"] for r in group), sum(r["episodes"] for r in group)
+    means = [sum(r[f] * r["successes"] for r in group if r["successes"]) / wins if wins else None for f in fields]
+    return (wins, n, *wilson_interval(wins, n), *means)
+
+
 def evaluate_lead(run: str, task: str, gains: str, lead: float, episodes: int, seed: int,
                   arms_only: bool) -> dict:
     transform = CommandLead(lead, dims=ARM_DIMS if arms_only else None)

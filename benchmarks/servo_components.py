@@ -35,10 +35,9 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling script, when loaded by path (tests)
-from command_lead import evaluate_with  # noqa: E402
+from command_lead import evaluate_with, pooled  # noqa: E402
 
 from sril_trl.envs.control import parse_gains  # noqa: E402
-from sril_trl.evaluation.metrics import wilson_interval  # noqa: E402
 from sril_trl.keys import ACTION_DIM, ACTION_KEY, DT, QPOS  # noqa: E402
 from sril_trl.transforms.settle import ARM_DIMS  # noqa: E402
 
@@ -110,9 +109,7 @@ def table(rows: list[dict]) -> str:
              "|---|---:|---:|---|---:|---:|---:|"]
     for servos in dict.fromkeys(r["servos"] for r in rows):
         group = [r for r in rows if r["servos"] == servos]
-        wins, n = sum(r["successes"] for r in group), sum(r["episodes"] for r in group)
-        lo, hi = wilson_interval(wins, n)
-        steps = sum(r["steps_mean"] * r["successes"] for r in group if r["successes"]) / wins if wins else None
+        wins, n, lo, hi, steps = pooled(group, "steps_mean")
         stage = sum(r["max_stage_mean"] * r["episodes"] for r in group) / n
         time = "- | -" if steps is None else f"{steps:.0f} | {steps * DT:.2f} s"
         lines.append(f"| {servos} | {wins / n:.0%} | {lo:.0%}-{hi:.0%} | "

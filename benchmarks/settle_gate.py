@@ -30,9 +30,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling script, when loaded by path (tests)
-from command_lead import evaluate_with  # noqa: E402
+from command_lead import evaluate_with, pooled  # noqa: E402
 
-from sril_trl.evaluation.metrics import wilson_interval  # noqa: E402
 from sril_trl.keys import DT  # noqa: E402
 from sril_trl.transforms.settle import SettleGate  # noqa: E402
 
@@ -53,10 +52,7 @@ def table(rows: list[dict]) -> str:
              "|---:|---:|---:|---:|---|---:|---:|---:|"]
     for point in dict.fromkeys((r["tolerance_deg"], r["max_hold"]) for r in rows):
         group = [r for r in rows if (r["tolerance_deg"], r["max_hold"]) == point]
-        wins, n = sum(r["successes"] for r in group), sum(r["episodes"] for r in group)
-        lo, hi = wilson_interval(wins, n)
-        steps = sum(r["steps_mean"] * r["successes"] for r in group if r["successes"]) / wins if wins else None
-        held = sum(r["held_mean"] * r["successes"] for r in group if r["successes"]) / wins if wins else None
+        wins, n, lo, hi, steps, held = pooled(group, "steps_mean", "held_mean")
         fmt = (lambda v, f: "-" if v is None else format(v, f))
         lines.append(f"| {point[0]:g} | {point[1]} | {wins / n:.0%} | {lo:.0%}-{hi:.0%} | "
                      f"{'/'.join(str(r['successes']) for r in group)} | {fmt(steps, '.0f')} | {fmt(held, '.0f')} | "
