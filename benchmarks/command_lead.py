@@ -20,6 +20,7 @@ import json
 import os
 import platform
 
+import mujoco
 import torch
 
 from sril_trl.envs import ServoGains
@@ -45,16 +46,20 @@ def evaluate_with(run: str, task: str, gains, transform, episodes: int, seed: in
     if transform is not None:
         env.insert_transform(0, transform)
     timed = TimedPolicy(policy)
-    results, held = [], []
+    results, held, unstable = [], [], 0
     for i in range(episodes):
         result, rollout = run_episode(env, timed, seed + i)
         results.append(result)
+        # MuJoCo resets a state whose accelerations blew up, with a warning counted until the next reset
+        unstable += int(env.base_env.physics.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0)
         extra = rollout.get(("next", "settle", "held"), None) if rollout is not None else None
         held.append(int(extra.reshape(-1)[-1]) if extra is not None else 0)
     env.close()
     wins = [(r, h) for r, h in zip(results, held) if r.success]
     return {"run": run, "gains": ServoGains.resolve(gains).to_dict(), "episodes": episodes,
-            "successes": len(wins), "max_stage_mean": sum(r.max_stage for r in results) / episodes,
+            "successes": len(wins), "faults": sum(bool(r.fault) for r in results),
+            "unstable": unstable,
+            "max_stage_mean": sum(r.max_stage for r in results) / episodes,
             "steps_mean": sum(r.control_steps + h for r, h in wins) / len(wins) if wins else None,
             "held_mean": sum(h for _, h in wins) / len(wins) if wins else None,
             "calls_mean": sum(r.policy_calls for r, _ in wins) / len(wins) if wins else None,

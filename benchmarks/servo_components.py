@@ -17,7 +17,8 @@ Usage::
 optionally with ``@GAIN`` (all 14 position dims) or ``@GAIN:arm`` (the arm joints only): the same servos with a
 :class:`CommandBoost` of that gain, a stiffer servo made in software at
 the control rate (``stock@2`` pushes as ``arm=3,gripper=3`` would at each step's start, up to the stock force limits;
-the stock servos have no damping, and an outer loop sampled every 20 ms can pump an oscillation instead).
+the stock servos have no damping, and an outer loop sampled every 20 ms can make them ring instead). A row
+counts the episodes that faulted and those in which MuJoCo reset a state whose accelerations blew up (``unstable``).
 """
 from __future__ import annotations
 
