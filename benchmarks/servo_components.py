@@ -12,6 +12,7 @@ Usage::
     .venv/bin/python benchmarks/servo_components.py --task bimanual_insertion \\
         --run runs/bench/recorded10k/runs/bimanual_insertion/act_stride3_stock_s0,... \\
         --servos "stock;high;gripper=3;arm=3;arm=3,damping=0.01,force=3;force=3" --episodes 20 [--json out.json]
+    .venv/bin/python benchmarks/servo_components.py --plot out.json ... --png servos.png   # no evaluation
 
 ``--servos`` is a ``;``-separated list of ``sril eval --gains`` settings (a preset or ``arm=3,force=3``), each
 optionally with ``@GAIN`` (all 14 position dims) or ``@GAIN:arm`` (the arm joints only): the same servos with a
@@ -118,16 +119,50 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def plot(saved: list[dict], out: str) -> None:
+    """Success (95% interval) of each servo setting, one panel per task, from saved ``--json`` files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(s["task"] for s in saved))
+    rows_of = {t: [r for s in saved if s["task"] == t for r in s["rows"]] for t in tasks}
+    settings = {t: list(dict.fromkeys(r["servos"] for r in rows_of[t])) for t in tasks}
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 0.35 * max(map(len, settings.values())) + 1.2),
+                             squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        names = settings[task]
+        stats = [pooled([r for r in rows_of[task] if r["servos"] == name]) for name in names]
+        rates = [100 * wins / n for wins, n, *_ in stats]
+        err = [[rate - 100 * lo for rate, (_, _, lo, _) in zip(rates, stats)],
+               [100 * hi - rate for rate, (_, _, _, hi) in zip(rates, stats)]]
+        colors = ["tab:red" if name == "stock" else "tab:gray" if "@" in name else "tab:blue" for name in names]
+        ax.barh(range(len(names)), rates, xerr=err, color=colors, capsize=3)
+        ax.set(yticks=range(len(names)), yticklabels=names, xlim=(0, 100), xlabel="success (%)", title=task)
+        ax.invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", required=True)
-    parser.add_argument("--run", required=True, help="comma-separated checkpoint folders")
+    parser.add_argument("--plot", nargs="+", metavar="JSON", help="draw --png from saved --json files; run nothing")
+    parser.add_argument("--png", default="servo_components.png")
+    parser.add_argument("--task")
+    parser.add_argument("--run", help="comma-separated checkpoint folders")
     parser.add_argument("--servos", default="stock;high;gripper=3;arm=3,damping=0.01,force=3;force=3")
     parser.add_argument("--calibration", default="stock", help="the servos whose calibrated COT/MCOD every row uses")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=200_000, help="validation seeds by default")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
+    if args.plot:
+        plot([json.loads(Path(f).read_text()) for f in args.plot], args.png)
+        return
+    if not (args.task and args.run):
+        raise SystemExit("servo_components: --task and --run are required (or --plot JSON ...)")
     torch.set_num_threads(1)
     try:
         settings = [(text.strip(), *parse_setting(text.strip())) for text in args.servos.split(";") if text.strip()]

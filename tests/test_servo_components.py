@@ -63,3 +63,16 @@ def test_the_servo_table_pools_the_checkpoints_of_each_setting():
     # (28 * 110 + 22 * 120) / 50 = 114.4 steps; stage (3.9 + 3.7) / 2
     assert lines[2] == "| high | 83% | 72%-91% | 28/22 | 3.80 | 114 | 2.29 s |"
     assert lines[3] == "| stock@0.5:arm | 0% | 0%-11% | 0 | 0.00 | - | - |"
+
+
+def test_the_servo_plot_draws_one_panel_per_task_from_saved_runs(tmp_path):
+    script = _script()
+    row = dict(episodes=30, successes=15, steps_mean=110.0, max_stage_mean=3.0)
+    saved = [{"task": "bimanual_insertion", "rows": [{**row, "servos": "stock"}, {**row, "servos": "high"}]},
+             {"task": "bimanual_stack", "rows": [{**row, "servos": "firm"}]}]
+    out = tmp_path / "servos.png"
+    script.plot(saved, str(out))
+    import matplotlib.image
+
+    height, width = matplotlib.image.imread(out).shape[:2]
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and width == 2 * 4.5 * 120  # two panels, 4.5 in each
