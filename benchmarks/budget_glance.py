@@ -71,8 +71,9 @@ RECORDED_SOURCES = {
 }
 
 
-#: config fields two pooled runs may differ in: where and how they ran, the rows each adds, its seeds and name
-POOL_FREE_FIELDS = EXECUTION_FIELDS + ROW_FIELDS + ("train_seeds", "name")
+#: config fields two pooled runs may differ in: where and how they ran, the rows each adds (its seeds among them)
+#: and its name
+POOL_FREE_FIELDS = EXECUTION_FIELDS + ROW_FIELDS + ("name",)
 
 
 def pool_summaries(parts: dict[str, dict]) -> dict:

@@ -162,6 +162,11 @@ def test_bench_reuses_an_evaluation_only_with_its_settings(tmp_path, monkeypatch
     # ... and evaluated again when it does not (two episodes recorded, one asked for)
     assert run_bench(cfg)["rows"][0]["episodes"] == 1
     assert json.loads(path.read_text())[SETTINGS_KEY]["episodes"] == 1
+    # another training seed under the same name adds its rows beside seed 0's
+    seed1 = run_bench(BenchConfig(**{**cfg.__dict__, "train_seeds": [1]}), command="sril bench --train-seeds 1")
+    assert [(r["variant"], r["train_seed"]) for r in seed1["rows"]] == [("act_te", 0), ("act_te", 1)]
+    assert seed1["config"]["train_seeds"] == [0, 1]
+    assert seed1["other_tasks_from"] == [{"command": "", "tasks": ["transfer_cube"], "train_seeds": [0]}]
 
 
 def test_bench_evaluates_again_when_the_checkpoint_at_its_path_has_other_weights(tmp_path, monkeypatch, caplog):

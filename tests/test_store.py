@@ -92,6 +92,43 @@ def test_a_bench_run_one_task_at_a_time_keeps_every_tasks_rows(tmp_path):
         "Machine: m\n\nTABLE\n\n")
 
 
+def test_a_bench_run_one_training_seed_at_a_time_keeps_every_seeds_rows(tmp_path, caplog):
+    from sril_trl.evaluation.store import merge_other_tasks, write_summary
+
+    def seeded(command, task, seeds):
+        summary = _summary(command, [task], rows=[{"task": task, "variant": "act_te", "train_seed": s} for s in seeds])
+        summary["config"]["train_seeds"] = list(seeds)
+        return summary
+
+    first = merge_other_tasks(seeded("bench --tasks b --train-seeds 0,1", "b", [0, 1]),
+                              seeded("bench --tasks a --train-seeds 0,1", "a", [0, 1]))
+    with caplog.at_level("INFO"):
+        second = merge_other_tasks(seeded("bench --tasks a --train-seeds 2", "a", [2]), first)
+    assert "keeps the rows of a (training seeds 0, 1), b from the previous run" in caplog.text
+    assert [(r["task"], r["train_seed"]) for r in second["rows"]] == [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("b", 1)]
+    assert second["config"]["train_seeds"] == [0, 1, 2] and second["config"]["tasks"] == ["a", "b"]
+    assert second["other_tasks_from"] == [
+        {"command": "bench --tasks a --train-seeds 0,1", "tasks": ["a"], "train_seeds": [0, 1]},
+        {"command": "bench --tasks b --train-seeds 0,1", "tasks": ["b"]}]
+    # seed 0 of a again: its rows are replaced, seeds 1 and 2 keep the commands that made them
+    third = merge_other_tasks(seeded("bench --tasks a --train-seeds 0", "a", [0]), second)
+    assert [(r["task"], r["train_seed"]) for r in third["rows"]] == [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("b", 1)]
+    assert third["other_tasks_from"] == [
+        {"command": "bench --tasks a --train-seeds 0,1", "tasks": ["a"], "train_seeds": [1]},
+        {"command": "bench --tasks b --train-seeds 0,1", "tasks": ["b"]},
+        {"command": "bench --tasks a --train-seeds 2", "tasks": ["a"], "train_seeds": [2]}]
+    # the same seeds again: the run's own rows replace them all
+    assert merge_other_tasks(seeded("bench --tasks a,b", "a", [0, 1, 2]), {**third, "rows": [
+        r for r in third["rows"] if r["task"] == "a"]})["rows"] == [
+        {"task": "a", "variant": "act_te", "train_seed": s} for s in (0, 1, 2)]
+    write_summary(third, tmp_path, lambda s: "TABLE\n")
+    assert (tmp_path / "table.md").read_text() == (
+        "Command: `bench --tasks a --train-seeds 0`\n\n"
+        "Rows of a (training seeds 1) from: `bench --tasks a --train-seeds 0,1`\n\n"
+        "Rows of b from: `bench --tasks b --train-seeds 0,1`\n\n"
+        "Rows of a (training seeds 2) from: `bench --tasks a --train-seeds 2`\n\nMachine: m\n\nTABLE\n\n")
+
+
 def test_a_bench_of_other_settings_replaces_the_previous_rows_with_a_warning(caplog):
     from sril_trl.evaluation.store import merge_other_tasks
 

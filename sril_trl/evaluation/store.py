@@ -218,9 +218,11 @@ def run_summary(command: str, cfg, rows: list[dict]) -> dict:
 #: config fields that say where and how a bench ran, not what it measured: a summary of other tasks made with
 #: other values of these is still the same benchmark
 EXECUTION_FIELDS = ("tasks", "workers", "train_jobs", "root", "cache")
-#: config fields that only add rows, each labelled with its value (a downsample method's rows name it, and a
-#: row its servos): a run that adds one for its tasks is still the same benchmark as the summary of the other tasks
-ROW_FIELDS = ("downsample", "gains", "sril_gains")
+#: config fields that only add rows, each labelled with its value (a downsample method's rows name it, a row its
+#: servos and its training seed): a run that adds one for its tasks is still the same benchmark as the summary
+#: of the other tasks, and a run of a task with other training seeds keeps that task's rows of the seeds it did
+#: not run
+ROW_FIELDS = ("downsample", "gains", "sril_gains", "train_seeds")
 #: config fields that decide only how each checkpoint's COT is chosen on validation seeds: a run that changes
 #: them for its tasks is still the same benchmark, and ``other_tasks_from`` records the values of the tasks
 #: whose rows it keeps
@@ -228,14 +230,17 @@ CALIBRATION_FIELDS = ("calibrate_episodes", "calibrate_cots")
 
 
 def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | None = None) -> dict:
-    """``summary`` with the rows of ``previous`` (the folder's last summary) for tasks it did not run, when both
-    are the same benchmark (configs equal but for :data:`EXECUTION_FIELDS`, :data:`ROW_FIELDS` and
-    :data:`CALIBRATION_FIELDS`), so a bench run one task at a time keeps every task's rows. The merged summary's
-    ``config["tasks"]`` lists them all, ``config["downsample"]``, ``["gains"]`` and ``["sril_gains"]`` every value
-    of the two (each row names its own), and ``"other_tasks_from"`` the earlier commands whose rows it keeps (with
-    ``"settings"``: the calibration settings of those rows where they are not the merged config's). A previous summary of another configuration is replaced, with a
-    warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs lacks
-    (a summary written before the setting existed) counts as its value in ``defaults``.
+    """``summary`` with the rows of ``previous`` (the folder's last summary) that it did not run again: those of
+    the tasks it did not run, and those of its tasks' training seeds it did not run, when both are the same
+    benchmark (configs equal but for :data:`EXECUTION_FIELDS`, :data:`ROW_FIELDS` and
+    :data:`CALIBRATION_FIELDS`), so a bench run one task (or one training seed) at a time keeps every row. The
+    merged summary's ``config["tasks"]`` lists every task, ``config["downsample"]``, ``["gains"]``,
+    ``["sril_gains"]`` and ``["train_seeds"]`` every value of the two (each row names its own), and
+    ``"other_tasks_from"`` the earlier commands whose rows it keeps: ``"tasks"``, with ``"train_seeds"`` where
+    the entry holds only some of a task's seeds, and ``"settings"``: the calibration settings of those rows
+    where they are not the merged config's. A previous summary of another configuration is replaced, with a
+    warning naming the fields that differ and the tasks whose rows go. A setting that one of the two configs
+    lacks (a summary written before the setting existed) counts as its value in ``defaults``.
 
     Examples:
         >>> old = {"command": "bench --tasks a", "config": {"tasks": ["a"], "steps": 3}, "rows": [{"task": "a"}]}
@@ -253,11 +258,24 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
         >>> more = {**new, "config": {**new["config"], "downsample": ["stride3", "gripper2-5"]}}  # a method for b
         >>> merge_other_tasks(more, {**old, "config": {**old["config"], "downsample": ["stride3"]}})["config"]
         {'tasks': ['a', 'b'], 'steps': 3, 'downsample': ['stride3', 'gripper2-5']}
+        >>> two = {"command": "bench --tasks a --train-seeds 0,1", "config": {"tasks": ["a"], "train_seeds": [0, 1]},
+        ...        "rows": [{"task": "a", "train_seed": 0}, {"task": "a", "train_seed": 1}]}
+        >>> third = {"command": "bench --tasks a --train-seeds 2", "config": {"tasks": ["a"], "train_seeds": [2]},
+        ...          "rows": [{"task": "a", "train_seed": 2}]}  # a third training seed for task a
+        >>> merged = merge_other_tasks(third, two)
+        >>> [r["train_seed"] for r in merged["rows"]], merged["config"]["train_seeds"], merged["other_tasks_from"]
+        ([0, 1, 2], [0, 1, 2], [{'command': 'bench --tasks a --train-seeds 0,1', 'tasks': ['a'], 'train_seeds': [0, 1]}])
     """
     if not previous or not previous.get("rows"):
         return summary
     tasks = list(summary["config"]["tasks"])
-    kept = [r for r in previous["rows"] if r.get("task") not in tasks]
+    seeds = summary["config"].get("train_seeds")
+
+    def run_again(row: dict) -> bool:
+        return row.get("task") in tasks and (seeds is None or row.get("train_seed") is None
+                                             or row["train_seed"] in seeds)
+
+    kept = [r for r in previous["rows"] if not run_again(r)]
     if not kept:
         return summary
     other_tasks = list(dict.fromkeys(r["task"] for r in kept))
@@ -272,27 +290,43 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
                        "replaced; rerun those tasks with this configuration to keep them", other_tasks,
                        ", ".join(differ))
         return summary
-    def entry(command: str, tasks: list[str], settings: dict) -> dict:
-        # the calibration settings of these rows, where they are not the merged config's
-        made = {k: settings.get(k, value(old_config, k)) for k in CALIBRATION_FIELDS}
-        differs = {k: v for k, v in made.items() if v != value(new_config, k)}
-        return {"command": command, "tasks": tasks, **({"settings": differs} if differs else {})}
+    # where each kept row came from: the first earlier entry that holds it, else the previous run's own command
+    earlier_entries = previous.get("other_tasks_from", [])
+    own = {"command": previous.get("command", ""), "tasks": other_tasks}
 
-    earlier = [entry(e["command"], [t for t in e["tasks"] if t in other_tasks], e.get("settings", {}))
-               for e in previous.get("other_tasks_from", [])]
-    earlier = [e for e in earlier if e["tasks"]]
-    earlier_tasks = {t for e in earlier for t in e["tasks"]}
-    own = [t for t in other_tasks if t not in earlier_tasks]
-    if own:
-        earlier.append(entry(previous.get("command", ""), own, {}))
+    def source(row: dict) -> dict:
+        return next((e for e in earlier_entries if row["task"] in e["tasks"]
+                     and ("train_seeds" not in e or row.get("train_seed") in e["train_seeds"])), own)
+
+    held = {id(src): (src, {}) for src in [*earlier_entries, own]}  # in order: source -> {task: its seeds}
+    for row in kept:
+        held[id(source(row))][1].setdefault(row["task"], set()).add(row.get("train_seed"))
+    sources_of = {t: {"this run"} for t in tasks}  # a task's seeds are named where its rows have several sources
+    for src, by_task in held.values():
+        for task in by_task:
+            sources_of.setdefault(task, set()).add(id(src))
+    entries = {}
+    for src, by_task in held.values():
+        # the calibration settings of these rows, where they are not the merged config's
+        made = {k: src.get("settings", {}).get(k, value(old_config, k)) for k in CALIBRATION_FIELDS}
+        differs = {k: v for k, v in made.items() if v != value(new_config, k)}
+        for task, task_seeds in by_task.items():
+            named = sorted(task_seeds) if len(sources_of[task]) > 1 and None not in task_seeds else None
+            key = (src["command"], json.dumps(differs, sort_keys=True), json.dumps(named))
+            entry = entries.setdefault(key, {"command": src["command"], "tasks": [],
+                                             **({"train_seeds": named} if named else {}),
+                                             **({"settings": differs} if differs else {})})
+            entry["tasks"].append(task)
+    logger.info("summary.json keeps the rows of %s from the previous run", ", ".join(
+        f"{', '.join(e['tasks'])}" + (f" (training seeds {', '.join(map(str, e['train_seeds']))})"
+                                      if "train_seeds" in e else "") for e in entries.values()))
     order = [t for t in previous["config"].get("tasks", []) if t in other_tasks] + tasks
-    logger.info("summary.json keeps the rows of %s from the previous run", ", ".join(other_tasks))
     rows_from = {k: list(dict.fromkeys([*(old_config.get(k) or []), *(new_config.get(k) or [])]))
                  for k in ROW_FIELDS if k in new_config or k in old_config}
     return {**summary, "config": {**summary["config"], "tasks": list(dict.fromkeys(order + other_tasks)), **rows_from},
-            "rows": sorted(kept + summary["rows"], key=lambda r: order.index(r["task"]) if r["task"] in order
-                           else len(order)),
-            "other_tasks_from": earlier}
+            "rows": sorted(kept + summary["rows"], key=lambda r: (order.index(r["task"]) if r["task"] in order
+                                                                  else len(order), r.get("train_seed") or 0)),
+            "other_tasks_from": list(entries.values())}
 
 
 def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
@@ -305,7 +339,10 @@ def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
     header = f"Command: `{summary['command']}`\n\n"
     for earlier in summary.get("other_tasks_from", []):
         settings = ", ".join(f"{k} {v}" for k, v in earlier.get("settings", {}).items())
-        header += f"Rows of {', '.join(earlier['tasks'])} from: `{earlier['command']}`"
+        seeds = earlier.get("train_seeds")
+        header += f"Rows of {', '.join(earlier['tasks'])}"
+        header += f" (training seeds {', '.join(map(str, seeds))})" if seeds else ""
+        header += f" from: `{earlier['command']}`"
         header += f" ({settings})\n\n" if settings else "\n\n"
     header += f"Machine: {summary['machine']}\n\n"
     (out / "table.md").write_text(header + table(summary) + "\n")
