@@ -263,8 +263,10 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
         >>> third = {"command": "bench --tasks a --train-seeds 2", "config": {"tasks": ["a"], "train_seeds": [2]},
         ...          "rows": [{"task": "a", "train_seed": 2}]}  # a third training seed for task a
         >>> merged = merge_other_tasks(third, two)
-        >>> [r["train_seed"] for r in merged["rows"]], merged["config"]["train_seeds"], merged["other_tasks_from"]
-        ([0, 1, 2], [0, 1, 2], [{'command': 'bench --tasks a --train-seeds 0,1', 'tasks': ['a'], 'train_seeds': [0, 1]}])
+        >>> [r["train_seed"] for r in merged["rows"]], merged["config"]["train_seeds"]
+        ([0, 1, 2], [0, 1, 2])
+        >>> merged["other_tasks_from"]  # the rows of seeds 0 and 1 came from the first command
+        [{'command': 'bench --tasks a --train-seeds 0,1', 'tasks': ['a'], 'train_seeds': [0, 1]}]
     """
     if not previous or not previous.get("rows"):
         return summary
