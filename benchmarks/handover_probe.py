@@ -302,6 +302,16 @@ def probe_parser(description: str, run_help: str) -> argparse.ArgumentParser:
     return p
 
 
+def dataset_report(script: str, path: Path, episodes) -> dict | None:
+    """A probe's report of the dataset at ``path``: its ``episodes(path)`` and the servos that recorded them;
+    ``None``, after one line on stderr naming ``script``, where ``path`` holds no dataset."""
+    if not (path / "meta.json").is_file():
+        print(f"{script}: {path} is not a dataset (no meta.json)", file=sys.stderr)
+        return None
+    observations = json.loads((path / "meta.json").read_text()).get("observations") or {}
+    return {"data": str(path), "gains": observations.get("servos", "stock"), "episodes": episodes(path)}
+
+
 def save_report(report: dict, shown: tuple[str, ...], path: Path | None) -> None:
     """Print ``report``'s ``shown`` entries; write the whole report to ``path`` (a JSON file) when given."""
     sys.stdout.write(json.dumps({k: report[k] for k in shown}, indent=1) + "\n")

@@ -198,12 +198,9 @@ def main(argv=None) -> int:
         sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
         return 0
     if args.data is not None:
-        if not (args.data / "meta.json").is_file():
-            print(f"peg_probe: {args.data} is not a dataset (no meta.json)", file=sys.stderr)
+        report = handover_probe.dataset_report("peg_probe", args.data, dataset_episodes)
+        if report is None:
             return 2
-        observations = json.loads((args.data / "meta.json").read_text()).get("observations") or {}
-        report = {"data": str(args.data), "gains": observations.get("servos", "stock"),
-                  "episodes": dataset_episodes(args.data)}
     elif args.run is None:
         print("peg_probe: --run (a checkpoint), --data (a dataset) or --table (probe reports) is needed",
               file=sys.stderr)

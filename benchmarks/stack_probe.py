@@ -197,13 +197,10 @@ def main(argv=None) -> int:
         sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
         return 0
     if args.data is not None:
-        if not (args.data / "meta.json").is_file():
-            print(f"stack_probe: {args.data} is not a dataset (no meta.json)", file=sys.stderr)
+        report = handover_probe.dataset_report("stack_probe", args.data, dataset_episodes)
+        if report is None:
             return 2
-        episodes = dataset_episodes(args.data)
-        observations = json.loads((args.data / "meta.json").read_text()).get("observations") or {}
-        report = {"data": str(args.data), "gains": observations.get("servos", "stock"), "episodes": episodes,
-                  "classes": dict(Counter(e["class"] for e in episodes).most_common())}
+        report["classes"] = dict(Counter(e["class"] for e in report["episodes"]).most_common())
         handover_probe.save_report(report, ("data", "classes"), args.json)
         return 0
     if args.run is None:
