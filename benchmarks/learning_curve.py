@@ -115,6 +115,20 @@ def run_servos(args) -> str:
     return parse_gains(args.gains or args.resimulate or "stock").name
 
 
+def short_servos(name: str) -> str:
+    """A servo setting's name without the fields at their stock values, for a legend.
+
+    Examples:
+        >>> short_servos("arm=2,gripper=1,damping=0,force=1"), short_servos("firm")
+        ('arm=2', 'firm')
+    """
+    if "=" not in name:
+        return name
+    stock = {"arm": "1", "gripper": "1", "damping": "0", "force": "1"}
+    kept = [part for part in name.split(",") if stock.get(part.partition("=")[0]) != part.partition("=")[2]]
+    return ",".join(kept) or "stock"
+
+
 def curve_tag(args) -> str:
     """The run and evaluation names' part for the training data: empty for the raw demos."""
     if not args.downsample:
@@ -255,7 +269,7 @@ def plot(summary: dict, out: Path) -> None:
     from sril_trl.evaluation.table1 import PAPER_TABLE_I
 
     for task in dict.fromkeys(r["task"] for r in summary["rows"]):
-        fig, ax = plt.subplots(figsize=(5, 3.5))
+        fig, ax = plt.subplots(figsize=(6, 4))
         rows = [r for r in summary["rows"] if r["task"] == task]
         line_of = lambda r: (r["config"], r["demos"], r.get("data", "raw"), r.get("gains", "stock"))  # noqa: E731
         for key in dict.fromkeys(line_of(r) for r in rows):
@@ -264,7 +278,7 @@ def plot(summary: dict, out: Path) -> None:
                         yerr=[[100 * (r["success_rate"] - r["success_ci95"][0]) for r in line],
                               [100 * (r["success_ci95"][1] - r["success_rate"]) for r in line]],
                         label=f"{key[0]}, {key[1]} demos" + ("" if key[2:] == ("raw", "stock") else
-                                                             f", {key[2]}, on {key[3]}"))
+                                                             f", {key[2]}, on {short_servos(key[3])}"))
         paper = PAPER_TABLE_I.get(task, {}).get("act_te")
         if paper:  # the paper's ACT (its final stage's success), the level issue 29 asks for
             ax.axhline(100 * paper[1], color="gray", ls="--", lw=1, label="the paper's ACT")
@@ -273,7 +287,7 @@ def plot(summary: dict, out: Path) -> None:
         steps = sorted({r["step"] for r in rows})
         ax.set_xticks(steps, [f"{s / 1000:g}k" if s >= 1000 else str(s) for s in steps])
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="lower right")
         fig.tight_layout()
         fig.savefig(out / f"{task}.png", dpi=120)
         plt.close(fig)
