@@ -312,6 +312,23 @@ def dataset_report(script: str, path: Path, episodes) -> dict | None:
     return {"data": str(path), "gains": observations.get("servos", "stock"), "episodes": episodes(path)}
 
 
+def table_or_data(script: str, args, table, episodes) -> tuple[int | None, dict | None]:
+    """The probes' inputs other than a checkpoint, for ``main``: ``--table`` prints ``table`` of the saved reports
+    (exit code 0); ``--data`` gives the dataset's report (or exit code 2 where it is none); with neither and no
+    ``--run``, one line on stderr and exit code 2. ``(None, None)``: probe the checkpoint ``--run``."""
+    if args.table:
+        sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
+        return 0, None
+    if args.data is not None:
+        report = dataset_report(script, args.data, episodes)
+        return (2, None) if report is None else (None, report)
+    if args.run is None:
+        print(f"{script}: --run (a checkpoint), --data (a dataset) or --table (probe reports) is needed",
+              file=sys.stderr)
+        return 2, None
+    return None, None
+
+
 def save_report(report: dict, shown: tuple[str, ...], path: Path | None) -> None:
     """Print ``report``'s ``shown`` entries; write the whole report to ``path`` (a JSON file) when given."""
     sys.stdout.write(json.dumps({k: report[k] for k in shown}, indent=1) + "\n")

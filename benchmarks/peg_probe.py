@@ -34,7 +34,6 @@ reference), from their recorded stages and observations.
 """
 from __future__ import annotations
 
-import json
 import sys
 from collections import Counter
 from pathlib import Path
@@ -194,18 +193,10 @@ def main(argv=None) -> int:
     p = handover_probe.probe_parser(__doc__.splitlines()[0], "a bimanual_insertion checkpoint")
     p.add_argument("--data", type=Path, default=None, help="measure this dataset's episodes instead of rollouts")
     args = p.parse_args(argv)
-    if args.table:
-        sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
-        return 0
-    if args.data is not None:
-        report = handover_probe.dataset_report("peg_probe", args.data, dataset_episodes)
-        if report is None:
-            return 2
-    elif args.run is None:
-        print("peg_probe: --run (a checkpoint), --data (a dataset) or --table (probe reports) is needed",
-              file=sys.stderr)
-        return 2
-    else:
+    code, report = handover_probe.table_or_data("peg_probe", args, table, dataset_episodes)
+    if code is not None:
+        return code
+    if report is None:
         torch.set_num_threads(1)
         policy = load_policy(args.run, task=TASK).eval()
         gains = parse_gains(args.gains) if args.gains else None

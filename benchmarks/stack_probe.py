@@ -36,7 +36,6 @@ reference a policy's geometry is read against.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import Counter
 from pathlib import Path
@@ -193,20 +192,13 @@ def main(argv=None) -> int:
                    help="the ensemble's weight exponent (w_k = exp(-m k), k = 0 newest; default ACT's -0.01)")
     p.add_argument("--data", type=Path, default=None, help="classify this dataset's episodes instead of rollouts")
     args = p.parse_args(argv)
-    if args.table:
-        sys.stdout.write(table([json.loads(path.read_text()) for path in args.table]))
-        return 0
-    if args.data is not None:
-        report = handover_probe.dataset_report("stack_probe", args.data, dataset_episodes)
-        if report is None:
-            return 2
+    code, report = handover_probe.table_or_data("stack_probe", args, table, dataset_episodes)
+    if code is not None:
+        return code
+    if report is not None:  # a dataset's episodes
         report["classes"] = dict(Counter(e["class"] for e in report["episodes"]).most_common())
         handover_probe.save_report(report, ("data", "classes"), args.json)
         return 0
-    if args.run is None:
-        print("stack_probe: --run (a checkpoint), --data (a dataset) or --table (probe reports) is needed",
-              file=sys.stderr)
-        return 2
     torch.set_num_threads(1)
     policy = load_policy(args.run, task="bimanual_stack").eval()
     gains = parse_gains(args.gains) if args.gains else None
