@@ -4,7 +4,7 @@ row (SRIL's executor with ACT's network on every-3rd-target demos re-simulated o
 Each task's rows come from the bench run that trained it at its chosen budget (`benchmarks/learning_curve.py`):
 30000 steps for stack and the two restore tasks (the restore tasks' curves peak there; stack's is level from
 10000 to 30000 on validation seeds, and its 10000-step rows, `budget10k`, are reported beside; its third training seed
-is `stack_seed2`'s, pooled), 10000 for
+is `stack_seed2`'s, pooled, and bimanual restore's `restore_seed2`'s), 10000 for
 insertion (its curve doubles from 3000 to 10000), and the bench's 3000 steps for transfer cube and extraction,
 where ACT (TE) is already at or above the paper's ACT. Both bars of the issue are checked per task: ACT (TE) within 10 points of
 the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (TE, stock)'s robot time. Writes
@@ -44,7 +44,7 @@ SOURCES = {
     "bimanual_stack": ("budget30k+stack_seed2", ("sril_act", "stride3", "firm")),  # a third training seed
     "bimanual_insertion": ("budget10k", ("sril_act", "stride3", "high")),
     "transfer_restore": ("budget30k", ("sril_act", "stride3", "firm")),
-    "bimanual_restore": ("budget30k", ("sril_act", "stride3", "firm")),
+    "bimanual_restore": ("budget30k+restore_seed2", ("sril_act", "stride3", "firm")),  # a third training seed
 }
 #: the bars: ACT (TE) within this of the paper's ACT; the fast row within this of ACT (TE), at most this ratio
 PAPER_GAP, SUCCESS_GAP, TIME_RATIO = 0.10, 0.03, 0.35

@@ -35,8 +35,10 @@ SUMMARIES = {
 }
 
 
-#: the committed sources with stack's two-seed run (the committed glance pools a third seed into it)
-SOURCES = {**glance.SOURCES, "bimanual_stack": ("budget30k", glance.SOURCES["bimanual_stack"][1])}
+#: the committed sources with the two-seed runs of stack and bimanual restore (the committed glance pools a third
+#: seed into each)
+SOURCES = {**glance.SOURCES, **{task: ("budget30k", glance.SOURCES[task][1])
+                                for task in ("bimanual_stack", "bimanual_restore")}}
 
 
 def test_both_bars_by_hand():
