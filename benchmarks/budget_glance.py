@@ -13,7 +13,8 @@ the paper's ACT, and the fast row at >= ACT (TE) - 3 points in <= 0.35x of ACT (
 ``--recorded`` checks issue 27's two bars instead, on the rows trained on *recorded* accelerated demos (no
 re-simulation): SRIL (ACT net) on the stock servos at >= ACT (TE) - 3 points in <= 0.5x of ACT (TE, stock)'s robot
 time, and on stiffer servos at the same success in <= 0.35x. ACT (TE) and the recorded rows come from two bench runs
-on the same raw demos and evaluation seeds, at the same training budget (checked); written to
+on the same raw demos and evaluation seeds, at the same training budget, ACT (TE) pooled over each recorded row's
+training seeds (both checked); written to
 ``benchmarks/results/recorded_glance/``.
 
     python benchmarks/budget_glance.py
@@ -32,6 +33,7 @@ import sys
 from pathlib import Path
 
 from sril_trl.evaluation.store import EXECUTION_FIELDS, ROW_FIELDS
+from sril_trl.evaluation.rows import row_key
 from sril_trl.evaluation.table1 import PAPER_TABLE_I, PAPER_TASKS, pooled_cells
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,13 +61,15 @@ RECORDED_SOURCES = {
                                       ("recorded_stride25", ("sril_act", "stride2.5", "stock"))]),
     "bimanual_extraction": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
                                          ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
-    "bimanual_stack": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
-                                     ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
+    "bimanual_stack": ("budget30k+stack_seed2", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                                 ("recorded30k", ("sril_act", "stride3 recorded", "firm")),
+                                                 ("recorded30k_stride25", ("sril_act", "stride2.5", "stock"))]),
     "bimanual_insertion": ("budget10k", [("recorded10k", ("sril_act", "stride3", "stock")),
                                          ("recorded10k", ("sril_act", "stride3 recorded", "high")),
                                          ("recorded10k_stride2", ("sril_act", "stride2", "stock"))]),
     "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
-                                       ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
+                                       ("recorded30k", ("sril_act", "stride3 recorded", "firm")),
+                                       ("recorded30k_stride25", ("sril_act", "stride2.5", "stock"))]),
     "bimanual_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
 }
@@ -158,20 +162,21 @@ def glance_rows(summaries: dict[str, dict], sources: dict = SOURCES) -> list[dic
 def recorded_rows(summaries: dict[str, dict], sources: dict = RECORDED_SOURCES) -> list[dict]:
     """One row per recorded-data row of ``sources`` found in ``summaries``, against its task's ACT (TE, stock).
 
-    Raises ``ValueError`` when a recorded row's folder holds the task but not that row, when ACT (TE)'s folder
-    lacks ACT (TE), or when the two were trained for different numbers of steps.
+    ACT (TE) is pooled over the training seeds of the recorded row it is set against, so a row with a third seed
+    meets ACT (TE)'s three seeds and a two-seed row the same two. Raises ``ValueError`` when a recorded row's
+    folder holds the task but not that row, when ACT (TE)'s folder lacks ACT (TE) or one of the row's seeds, or
+    when the two were trained for different numbers of steps.
     """
     out = []
     for task, _, name, _ in PAPER_TASKS:
         if task not in sources or sources[task][0] not in summaries:
             continue
         act_folder, entries = sources[task]
-        if not any(r["task"] == task for r in summaries[act_folder]["rows"]):
+        act_rows = [r for r in summaries[act_folder]["rows"] if r["task"] == task]
+        if not act_rows:
             continue
-        act = pooled_cells(summaries[act_folder]["rows"], task, ACT_TE)
-        if act is None:
+        if pooled_cells(act_rows, task, ACT_TE) is None:
             raise ValueError(f"{act_folder}/summary.json has no ACT (TE) row of {task}")
-        success = act["columns"][-1]
         for folder, key in entries:
             summary = summaries.get(folder)
             if summary is None or not any(r["task"] == task for r in summary["rows"]):
@@ -179,6 +184,12 @@ def recorded_rows(summaries: dict[str, dict], sources: dict = RECORDED_SOURCES) 
             fast = pooled_cells(summary["rows"], task, key)
             if fast is None:
                 raise ValueError(f"{folder}/summary.json has no {key} row of {task}")
+            seeds = {r.get("train_seed") for r in summary["rows"] if r["task"] == task and row_key(r) == key}
+            act = pooled_cells([r for r in act_rows if r.get("train_seed") in seeds], task, ACT_TE)
+            if act is None or act["seeds"] < len(seeds):
+                raise ValueError(f"{task}: {folder}'s {key[1]} row has training seeds {sorted(seeds)} and "
+                                 f"{act_folder}'s ACT (TE) not all of them; a ratio needs the same seeds")
+            success = act["columns"][-1]
             steps = summary["config"]["steps"], summaries[act_folder]["config"]["steps"]
             if steps[0] != steps[1]:
                 raise ValueError(f"{task}: {folder} trained {steps[0]} steps and {act_folder} {steps[1]} steps; "

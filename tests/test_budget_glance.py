@@ -120,17 +120,37 @@ def test_recorded_bars_by_hand():
     assert not glance.recorded_rows(slow, firm_only)[0]["fast_met"]  # 80% at 2.8 / 7.9 = 0.354x > 0.35x
 
 
+def test_recorded_rows_meet_act_te_on_their_own_seeds():
+    act = summary(30000, SUMMARIES["budget30k"]["rows"] + [
+        row("bimanual_stack", "act_te", "none", "stock", 2, 0.90, 7.6, STACK)])
+    three = summary(30000, [recorded("bimanual_stack", "stock", s, 0.88, 3.4, STACK, "stride2.5") for s in (0, 1, 2)])
+    sources = {"bimanual_stack": ("act", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                          ("three", ("sril_act", "stride2.5", "stock"))])}
+    two, both = glance.recorded_rows({"act": act, "recorded30k": RECORDED["recorded30k"], "three": three}, sources)
+    # seeds 0 and 1: ACT (TE) (38 + 41) / 100 = 79% in 7.9 s, as without the third seed
+    assert (two["act"], two["act_time"], two["seeds"]) == (0.79, pytest.approx(7.9), 2)
+    # seeds 0, 1 and 2: (38 + 41 + 45) / 150 = 82.7% in (7.8 + 8.0 + 7.6) / 3 = 7.8 s; 88% >= 79.7% at 0.436x
+    assert (both["act"], both["act_time"], both["seeds"]) == (pytest.approx(124 / 150), pytest.approx(7.8), 3)
+    assert both["ratio"] == pytest.approx(3.4 / 7.8) and both["fast_met"]
+    other = summary(30000, [recorded("bimanual_stack", "stock", s, 0.88, 3.4, STACK, "stride2.5") for s in (0, 3)])
+    with pytest.raises(ValueError, match=r"^bimanual_stack: three's stride2.5 row has training seeds \[0, 3\] and "
+                                         r"act's ACT \(TE\) not all of them; a ratio needs the same seeds$"):
+        glance.recorded_rows({"act": act, "three": other}, sources)
+
+
 def test_recorded_rows_need_one_budget(tmp_path, capsys):
     other = {"budget30k": RECORDED["budget30k"], "recorded30k": dict(RECORDED["recorded30k"], config={"steps": 3000})}
     with pytest.raises(ValueError, match=r"^bimanual_stack: recorded30k trained 3000 steps and budget30k 30000 steps; "
                                          r"a ratio needs one budget$"):
         glance.recorded_rows(other, RECORDED_SOURCES)
+    # the committed sources pool stack's third ACT (TE) seed (stack_seed2) into budget30k
+    other["stack_seed2"] = summary(30000, [row("bimanual_stack", "act_te", "none", "stock", 2, 0.90, 7.6, STACK)])
     for name, data in other.items():
         (tmp_path / name).mkdir()
         (tmp_path / name / "summary.json").write_text(json.dumps(data))
     assert glance.main(["--recorded", "--results", str(tmp_path)]) == 2
-    assert capsys.readouterr().err == ("budget_glance: bimanual_stack: recorded30k trained 3000 steps and budget30k "
-                                       "30000 steps; a ratio needs one budget\n")
+    assert capsys.readouterr().err == ("budget_glance: bimanual_stack: recorded30k trained 3000 steps and "
+                                       "budget30k+stack_seed2 30000 steps; a ratio needs one budget\n")
 
 
 def test_a_third_seed_from_another_run_is_pooled(tmp_path, capsys):
