@@ -22,8 +22,9 @@ training seeds (both checked); written to
     python benchmarks/budget_glance.py --recorded
 
 A source written ``A+B`` pools the rows of two bench runs of one protocol that trained other seeds (e.g. a third
-training seed run later under another name): every setting but the seeds, the tasks and the rows each adds must
-be equal, and no (task, row, seed) may be in both.
+training seed run later under another name): every setting but the seeds, the tasks, the rows each adds (its
+variants, methods and servos) and whether it re-simulated its demos must be equal, no (task, row, seed) may be in
+both, and a row both hold must be trained on the same data (recorded or re-simulated, on the same servos).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ import sys
 from pathlib import Path
 
 from sril_trl.evaluation.store import EXECUTION_FIELDS, ROW_FIELDS
-from sril_trl.evaluation.rows import row_key
+from sril_trl.evaluation.rows import row_key, with_train_data
 from sril_trl.evaluation.table1 import PAPER_TABLE_I, PAPER_TASKS, pooled_cells
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,10 +56,10 @@ STOCK_RATIO = 0.5
 #: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key), ...]), at each task's chosen budget:
 #: 30000 steps for stack and the restore tasks, 10000 for insertion, the bench's 3000 for the other two
 RECORDED_SOURCES = {
-    "transfer_cube": ("fast_actnet", [("recorded", ("sril_act", "stride3", "stock")),
-                                      ("recorded", ("sril_act", "stride3 recorded", "high")),
-                                      ("recorded_stride2", ("sril_act", "stride2", "stock")),
-                                      ("recorded_stride25", ("sril_act", "stride2.5", "stock"))]),
+    "transfer_cube": ("fast_actnet+tc_seed2", [("recorded", ("sril_act", "stride3", "stock")),
+                                               ("recorded", ("sril_act", "stride3 recorded", "high")),
+                                               ("recorded_stride2", ("sril_act", "stride2", "stock")),
+                                               ("recorded_stride25+tc_seed2", ("sril_act", "stride2.5", "stock"))]),
     "bimanual_extraction": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
                                          ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
     "bimanual_stack": ("budget30k+stack_seed2", [("recorded30k", ("sril_act", "stride3", "stock")),
@@ -75,9 +76,10 @@ RECORDED_SOURCES = {
 }
 
 
-#: config fields two pooled runs may differ in: where and how they ran, the rows each adds (its seeds among them)
-#: and its name
-POOL_FREE_FIELDS = EXECUTION_FIELDS + ROW_FIELDS + ("name",)
+#: config fields two pooled runs may differ in: where and how they ran, the rows each adds (its seeds and variants
+#: among them), its name, and whether its accelerated demos were re-simulated (each row records what it was trained
+#: on, and a row of two runs must be trained on the same)
+POOL_FREE_FIELDS = EXECUTION_FIELDS + ROW_FIELDS + ("name", "variants", "resimulate")
 
 
 def pool_summaries(parts: dict[str, dict]) -> dict:
@@ -99,23 +101,32 @@ def pool_summaries(parts: dict[str, dict]) -> dict:
         ValueError: a and c differ in steps (30000 vs 10000): they are not one protocol to pool
     """
     first, base = next(iter(parts.items()))
-    rows, seen = [], {}
+    rows, seen, trained = [], {}, {}
     for name, summary in parts.items():
         for k in sorted(set(base["config"]) | set(summary["config"])):
             if k not in POOL_FREE_FIELDS and base["config"].get(k) != summary["config"].get(k):
                 raise ValueError(f"{first} and {name} differ in {k} ({base['config'].get(k)!r} vs "
                                  f"{summary['config'].get(k)!r}): they are not one protocol to pool")
         for r in summary["rows"]:
+            r = with_train_data(r, bool(summary["config"].get("resimulate")))
             key = (r["task"], r["variant"], r.get("downsample"), r.get("gains"), r.get("train_seed"))
             if key in seen:
                 raise ValueError(f"{seen[key]} and {name} both hold {key}: a pool takes each seed from one run")
             seen[key] = name
+            data = (r["train_data"], r["train_gains"])
+            other = trained.setdefault((r["task"], *row_key(r)), (name, data))
+            if other[1] != data:
+                raise ValueError(f"{other[0]}'s and {name}'s {row_key(r)} rows of {r['task']} were trained on "
+                                 f"{other[1][0]} ({other[1][1]}) and {data[0]} ({data[1]}) demos: not one row to pool")
             rows.append(r)
     configs = [summary["config"] for summary in parts.values()]
     seeds = sorted({s for config in configs for s in config.get("train_seeds", [])})
-    added = {k: list(dict.fromkeys(v for config in configs for v in config.get(k) or [])) for k in ROW_FIELDS
-             if any(k in config for config in configs)}  # every row-adding value, as the bench's merge keeps them
-    return {"config": {**base["config"], **added, "train_seeds": seeds}, "rows": rows, "pooled_from": list(parts)}
+    added = {k: list(dict.fromkeys(v for config in configs for v in config.get(k) or [])) for k in
+             ROW_FIELDS + ("variants",) if any(k in config for config in configs)}  # every row-adding value
+    resimulate = {bool(config.get("resimulate")) for config in configs}
+    return {"config": {**base["config"], **added, "train_seeds": seeds,
+                       "resimulate": resimulate.pop() if len(resimulate) == 1 else None},  # else: per row
+            "rows": rows, "pooled_from": list(parts)}
 
 
 def load_summaries(results: Path, folders) -> dict[str, dict]:

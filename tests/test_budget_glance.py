@@ -171,3 +171,33 @@ def test_a_third_seed_from_another_run_is_pooled(tmp_path, capsys):
                         "--source", "bimanual_stack=budget30k+stack_seed2"]) == 2
     assert capsys.readouterr().err == ("budget_glance: budget30k and stack_seed2 both hold ('bimanual_stack', "
                                        "'act_te', 'none', 'stock', 0): a pool takes each seed from one run\n")
+
+
+def test_a_pool_may_differ_in_variants_and_resimulation_but_not_in_a_rows_data():
+    # fast_actnet-like: every variant, re-simulated; a later seed: ACT (TE) and a recorded row only, no
+    # train_data fields in the older run (taken from its resimulate setting)
+    older = {"config": {"steps": 3000, "variants": ["act_te", "sril_act"], "resimulate": True, "train_seeds": [0]},
+             "rows": [{k: v for k, v in r.items() if k not in ("train_data", "train_gains")} for r in
+                      (row("transfer_cube", "act_te", "none", "stock", 0, 0.90, 4.0, TC),
+                       row("transfer_cube", "sril_act", "stride3", "high", 0, 0.96, 1.4, TC))]}
+    later = {"config": {"steps": 3000, "variants": ["act_te", "sril_act_no_sil"], "resimulate": False,
+                        "train_seeds": [2]},
+             "rows": [row("transfer_cube", "act_te", "none", "stock", 2, 0.98, 4.2, TC),
+                      dict(row("transfer_cube", "sril_act_no_sil", "stride2.5", "stock", 2, 0.9, 2.2, TC),
+                           train_data="recorded")]}
+    pooled = glance.pool_summaries({"older": older, "later": later})
+    assert pooled["config"]["variants"] == ["act_te", "sril_act", "sril_act_no_sil"]
+    assert pooled["config"]["train_seeds"] == [0, 2] and pooled["config"]["resimulate"] is None
+    assert [(r["variant"], r["train_data"], r["train_gains"]) for r in pooled["rows"]] == [
+        ("act_te", "raw", "stock"), ("sril_act", "resimulated", "high"), ("act_te", "raw", "stock"),
+        ("sril_act_no_sil", "recorded", "stock")]
+    # ACT (TE) pooled over both runs: (45 + 49) / 100 in (4.0 + 4.2) / 2 s
+    act = glance.pooled_cells(pooled["rows"], "transfer_cube", glance.ACT_TE)
+    assert act["rates"]["Transfer"] == 0.94 and act["robot_time_s"] == pytest.approx(4.1)
+    # a stride3 row on `high` re-simulated in one run and recorded on `high` in the other is not one row
+    later["rows"].append(dict(row("transfer_cube", "sril_act", "stride3", "high", 2, 0.5, 1.5, TC),
+                              train_data="recorded", train_gains="high"))
+    with pytest.raises(ValueError, match=r"^older's and later's \('sril_act', 'stride3', 'high'\) rows of "
+                                         r"transfer_cube were trained on resimulated \(high\) and recorded \(high\) "
+                                         r"demos: not one row to pool$"):
+        glance.pool_summaries({"older": older, "later": later})

@@ -6,7 +6,8 @@ every step, ``sril``: ensemble + cognitive offloading). :data:`ROWS` are the row
 ``sril latency-sweep``: each is a (checkpoint preset, mode) pair, e.g. ``sril_no_sil`` is the SRIL checkpoint
 executed like ``act_te``. :data:`ACCELERATED` are the rows whose checkpoints are trained on the accelerated
 demos, :data:`ROW_NAMES` the rows' names in tables; :func:`row_key` and :func:`row_name` tell the rows of a
-summary apart (acceleration, servos) and name them. This module imports nothing of the package: every
+summary apart (acceleration, servos) and name them, and :func:`with_train_data` gives a row of an older summary
+what its checkpoint was trained on. This module imports nothing of the package: every
 layer of the evaluation (rollout, bench, latency sweep, reports, Table I) reads it.
 
 Examples:
@@ -20,7 +21,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
-__all__ = ["VARIANTS", "ROWS", "ACCELERATED", "ROW_NAMES", "row_key", "row_name"]
+__all__ = ["VARIANTS", "ROWS", "ACCELERATED", "ROW_NAMES", "row_key", "row_name", "with_train_data"]
 
 #: execution mode of SRILOffload for each evaluation variant
 VARIANTS = {"act_chunk": "act_chunk", "act_te": "act_te", "sril": "sril"}
@@ -80,3 +81,23 @@ def row_name(key: tuple[str, str, str], keys: Sequence[tuple[str, str, str]] = (
     several_methods = len({k[1] for k in keys if k[1] != "none"}) > 1 or downsample not in ("none", "spam")
     parts = ([downsample] if several_methods and downsample != "none" else []) + ([gains] if several_gains else [])
     return f"{name} [{', '.join(parts)}]" if parts else name
+
+
+def with_train_data(row: dict, resimulated: bool) -> dict:
+    """``row`` with what its checkpoint was trained on: ``train_data`` ("raw", "recorded" or "resimulated") and
+    ``train_gains`` (the servos that made those demos). A row of a summary older than these fields gets them from
+    its bench's ``resimulate`` setting: re-simulated demos are made on the servos the row runs on, recorded ones
+    on the stock servos. A row that has them is returned as it is.
+
+    Examples:
+        >>> old = {"variant": "sril_act", "downsample": "stride3", "gains": "high"}
+        >>> {k: with_train_data(old, resimulated=r)["train_gains"] for r, k in ((True, "re-simulated"), (False, "recorded"))}
+        {'re-simulated': 'high', 'recorded': 'stock'}
+        >>> with_train_data({"variant": "act_te", "downsample": "none", "gains": "high"}, True)["train_data"]
+        'raw'
+    """
+    if "train_data" in row:
+        return row
+    data = ("resimulated" if resimulated else "recorded") if row.get("downsample", "none") != "none" else "raw"
+    gains = row.get("gains", "stock") if data == "resimulated" else "stock"
+    return {**row, "train_data": data, "train_gains": gains}
