@@ -53,8 +53,9 @@ SOURCES = {
 PAPER_GAP, SUCCESS_GAP, TIME_RATIO = 0.10, 0.03, 0.35
 #: issue 27's time bars for rows trained on recorded demos: on the servos that recorded them, and on stiffer ones
 STOCK_RATIO = 0.5
-#: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key), ...]), at each task's chosen budget:
-#: 30000 steps for stack and the restore tasks, 10000 for insertion, the bench's 3000 for the other two
+#: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key[, its own ACT (TE) folder]), ...]), at
+#: each task's chosen budget: 30000 steps for stack and the restore tasks, 10000 for insertion, the bench's 3000 for
+#: the other two
 RECORDED_SOURCES = {
     "transfer_cube": ("fast_actnet+tc_seed2", [("recorded", ("sril_act", "stride3", "stock")),
                                                ("recorded", ("sril_act", "stride3 recorded", "high")),
@@ -68,9 +69,13 @@ RECORDED_SOURCES = {
     "bimanual_insertion": ("budget10k", [("recorded10k", ("sril_act", "stride3", "stock")),
                                          ("recorded10k", ("sril_act", "stride3 recorded", "high")),
                                          ("recorded10k_stride2", ("sril_act", "stride2", "stock"))]),
+    # budget30k's ACT (TE) and recorded30k's demos come from the MuJoCo 4.1.0 install; the rows trained on demos
+    # recorded afresh on 4.2.0 meet ACT (TE) trained again on those (budget30k_tr_rerun)
     "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm")),
-                                       ("recorded30k_stride25", ("sril_act", "stride2.5", "stock"))]),
+                                       ("recorded30k_stride25", ("sril_act", "stride2.5", "stock"), "budget30k_tr_rerun"),
+                                       ("recorded30k_tr_stiff", ("sril_act", "stride3 recorded", "high"),
+                                        "budget30k_tr_rerun")]),
     "bimanual_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
 }
@@ -173,25 +178,26 @@ def glance_rows(summaries: dict[str, dict], sources: dict = SOURCES) -> list[dic
 def recorded_rows(summaries: dict[str, dict], sources: dict = RECORDED_SOURCES) -> list[dict]:
     """One row per recorded-data row of ``sources`` found in ``summaries``, against its task's ACT (TE, stock).
 
-    ACT (TE) is pooled over the training seeds of the recorded row it is set against, so a row with a third seed
-    meets ACT (TE)'s three seeds and a two-seed row the same two. Raises ``ValueError`` when a recorded row's
-    folder holds the task but not that row, when ACT (TE)'s folder lacks ACT (TE) or one of the row's seeds, or
-    when the two were trained for different numbers of steps.
+    An entry ``(folder, key)`` is set against the task's ACT (TE) folder, ``(folder, key, act_folder)`` against
+    ``act_folder``'s (a row whose demos were recorded on another install than that ACT (TE)'s). ACT (TE) is pooled
+    over the training seeds of the recorded row it is set against, so a row with a third seed meets ACT (TE)'s
+    three seeds and a two-seed row the same two. Raises ``ValueError`` when a recorded row's folder holds the task
+    but not that row, when ACT (TE)'s folder lacks ACT (TE) or one of the row's seeds, or when the two were
+    trained for different numbers of steps.
     """
     out = []
     for task, _, name, _ in PAPER_TASKS:
-        if task not in sources or sources[task][0] not in summaries:
+        if task not in sources:
             continue
-        act_folder, entries = sources[task]
-        act_rows = [r for r in summaries[act_folder]["rows"] if r["task"] == task]
-        if not act_rows:
-            continue
-        if pooled_cells(act_rows, task, ACT_TE) is None:
-            raise ValueError(f"{act_folder}/summary.json has no ACT (TE) row of {task}")
-        for folder, key in entries:
+        task_act, entries = sources[task]
+        for folder, key, *own_act in entries:
+            act_folder = own_act[0] if own_act else task_act
             summary = summaries.get(folder)
-            if summary is None or not any(r["task"] == task for r in summary["rows"]):
+            if act_folder not in summaries or summary is None or not any(r["task"] == task for r in summary["rows"]):
                 continue  # named in recorded_table's footer
+            act_rows = [r for r in summaries[act_folder]["rows"] if r["task"] == task]
+            if pooled_cells(act_rows, task, ACT_TE) is None:
+                raise ValueError(f"{act_folder}/summary.json has no ACT (TE) row of {task}")
             fast = pooled_cells(summary["rows"], task, key)
             if fast is None:
                 raise ValueError(f"{folder}/summary.json has no {key} row of {task}")
@@ -241,8 +247,8 @@ def recorded_table(rows: list[dict], sources: dict = RECORDED_SOURCES) -> str:
                      f"{len(anyrow)} by any recorded row listed.")
     lines.append("Success is the second stage's, pooled over the training seeds; robot time is the mean over "
                  "successful episodes; ACT (TE) and the recorded rows share demos, evaluation seeds and budget.")
-    missing = [f"{task} (`{folder}`)" for task, (_, entries) in sources.items() for folder, _ in entries
-               if not any(r["task"] == task and r["source"] == folder for r in rows)]
+    missing = [f"{task} (`{entry[0]}`)" for task, (_, entries) in sources.items() for entry in entries
+               if not any(r["task"] == task and r["source"] == entry[0] and r["fast"] == entry[1] for r in rows)]
     if missing:
         lines.append(f"Not in the results yet: {', '.join(dict.fromkeys(missing))}.")
     return "\n".join(lines) + "\n"
@@ -356,7 +362,8 @@ def main(argv=None) -> int:
 
 def _main_recorded(args) -> int:
     out = args.out if args.out != RESULTS / "budget_glance" else args.results / "recorded_glance"
-    folders = sorted({f for act, entries in RECORDED_SOURCES.values() for f in [act] + [e[0] for e in entries]})
+    folders = sorted({f for act, entries in RECORDED_SOURCES.values()
+                      for f in [act] + [e[0] for e in entries] + [e[2] for e in entries if len(e) > 2]})
     try:
         summaries = load_summaries(args.results, folders)
         rows = recorded_rows(summaries)

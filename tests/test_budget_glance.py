@@ -138,6 +138,23 @@ def test_recorded_rows_meet_act_te_on_their_own_seeds():
         glance.recorded_rows({"act": act, "three": other}, sources)
 
 
+def test_a_recorded_row_may_name_its_own_act_te():
+    # a row whose demos were recorded on another install meets that install's ACT (TE), not the task's
+    rerun = summary(30000, [row("bimanual_stack", "act_te", "none", "stock", s, 0.96, 9.0, STACK) for s in (0, 1)])
+    sources = {"bimanual_stack": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
+                                                ("recorded30k", ("sril_act", "stride3 recorded", "firm"), "rerun")])}
+    stock, firm = glance.recorded_rows({**RECORDED, "rerun": rerun}, sources)
+    assert (stock["act_source"], stock["act"], stock["act_time"]) == ("budget30k", 0.79, pytest.approx(7.9))
+    # firm 77% against the rerun's 96%: under 93%, in 2.7 / 9.0 = 0.30x
+    assert (firm["act_source"], firm["act"], firm["ratio"]) == ("rerun", 0.96, pytest.approx(0.3))
+    assert not firm["fast_met"]
+    assert "`recorded30k` / `rerun` (2 x 50 episodes)" in glance.recorded_table([stock, firm], sources)
+    # without the rerun's summary the row is left out and named under the table
+    (only,) = glance.recorded_rows(RECORDED, sources)
+    assert only["fast"] == ("sril_act", "stride3", "stock")
+    assert glance.recorded_table([only], sources).endswith("Not in the results yet: bimanual_stack (`recorded30k`).\n")
+
+
 def test_recorded_rows_need_one_budget(tmp_path, capsys):
     other = {"budget30k": RECORDED["budget30k"], "recorded30k": dict(RECORDED["recorded30k"], config={"steps": 3000})}
     with pytest.raises(ValueError, match=r"^bimanual_stack: recorded30k trained 3000 steps and budget30k 30000 steps; "
