@@ -1,8 +1,8 @@
 """The README's fast-execution tables from ``sril bench`` summaries: per task, every row with what its
 checkpoint was trained on, its stage columns pooled over training seeds, the success's 95% Wilson interval,
 the per-seed success, steps, robot time against ACT (TE) on the stock servos (over the row's own training
-seeds), policy calls and the ``sril``-mode rows' COT per seed. Several summaries are laid side by side (their rows in the order given;
-a row key that two summaries share is taken from the first).
+seeds), policy calls and the ``sril``-mode rows' COT per seed. Several summaries are laid side by side (their
+rows in the order given; a row key that two summaries share is taken from the first).
 
     python benchmarks/fast_table.py benchmarks/results/fast_actnet/summary.json
     python benchmarks/fast_table.py benchmarks/results/fast_actnet/summary.json benchmarks/results/recorded/summary.json
