@@ -12,6 +12,7 @@ from sril_trl.envs import TASKS
 from sril_trl.evaluation import EpisodeResult, aggregate, evaluate, loop_time, wilson_interval
 from sril_trl.evaluation.bench import BenchConfig, markdown_table, run_bench
 from sril_trl.modules import make_policy
+from sril_trl.versions import software_versions
 
 
 def test_loop_time_waits_for_slow_inference_only():
@@ -119,6 +120,7 @@ def test_tiny_bench_writes_the_schema(tmp_path):
             assert key in row, key
         assert set(row["stage_rates"]) == {"Lift", "Transfer"} and row["episodes"] == 2
     assert on_disk["rows"][-1]["offload"]["cot"] == 0.5  # the per-task offload settings reach the sril row
+    assert {r["mujoco"] for r in on_disk["rows"]} == {software_versions()["mujoco"]}  # what each row ran on
     table = (out / "table.md").read_text()
     assert "| ACT (No Integration) |" in table and "| SRIL |" in table
     assert table.count("\n| ") >= 5 and (out / "speed.png").exists()

@@ -129,6 +129,24 @@ def test_a_bench_run_one_training_seed_at_a_time_keeps_every_seeds_rows(tmp_path
         "Rows of a (training seeds 2) from: `bench --tasks a --train-seeds 2`\n\nMachine: m\n\nTABLE\n\n")
 
 
+def test_a_summary_names_the_rows_evaluated_on_another_simulator(tmp_path):
+    """A summary's machine is its last run's; rows kept from an earlier run, or read from evaluations cached on
+    another install, keep the simulator version their evaluations recorded, and the table says which differ."""
+    from sril_trl.evaluation.store import merge_other_tasks, write_summary
+
+    earlier = _summary("bench --tasks a", ["a"], rows=[{"task": "a", "variant": "act_te", "mujoco": "4.1.0"},
+                                                       {"task": "a", "variant": "sril_act"}])
+    later = {**_summary("bench --tasks b", ["b"], rows=[{"task": "b", "variant": "act_te", "mujoco": "4.2.0"}]),
+             "software": {"mujoco": "4.2.0"}}
+    write_summary(merge_other_tasks(later, earlier), tmp_path, lambda s: "TABLE\n")
+    assert (tmp_path / "table.md").read_text() == (
+        "Command: `bench --tasks b`\n\nRows of a from: `bench --tasks a`\n\nMachine: m\n\n"
+        "Evaluated on another simulator than this machine (mujoco 4.2.0): a (1 row on mujoco 4.1.0, 1 not recorded)"
+        "\n\nTABLE\n\n")
+    write_summary(later, tmp_path, lambda s: "TABLE\n")  # every row on this machine's simulator: no line
+    assert (tmp_path / "table.md").read_text() == "Command: `bench --tasks b`\n\nMachine: m\n\nTABLE\n\n"
+
+
 def test_a_bench_of_other_settings_replaces_the_previous_rows_with_a_warning(caplog):
     from sril_trl.evaluation.store import merge_other_tasks
 

@@ -345,10 +345,12 @@ def _finished_rows(cfg: BenchConfig, task: str, all_gains, sril_gains) -> list[d
 def _row(task, variant, seed, downsample, gains, report, data_gains: ServoGains, resimulated: bool = False) -> dict:
     """A summary row; ``train_data`` says what the checkpoint was trained on ("raw": the raw demos; "recorded":
     accelerated demos with their recorded observations; "resimulated": accelerated demos replayed on
-    ``train_gains``), ``train_gains`` the servos those observations come from, ``gains`` the servos run on."""
+    ``train_gains``), ``train_gains`` the servos those observations come from, ``gains`` the servos run on,
+    ``mujoco`` the simulator's version the evaluation recorded (None: one from before reports recorded it)."""
     data = "raw" if downsample == "none" else "resimulated" if resimulated else "recorded"
     row = {"task": task, "variant": variant, "train_seed": seed, "downsample": downsample, "gains": gains.name,
-           "train_data": data, "train_gains": data_gains.name, "offload": report["offload"], **report["summary"]}
+           "train_data": data, "train_gains": data_gains.name, "offload": report["offload"],
+           "mujoco": (report.get("software") or {}).get("mujoco"), **report["summary"]}
     logger.info("%s %s [%s, %s] seed %d: success %.0f%%, steps %s, calls %s", task, variant, downsample,
                 gains.name, seed, 100 * row["success_rate"], num(row["steps_mean"], "{:.1f}"),
                 num(row["policy_calls_mean"], "{:.1f}"))

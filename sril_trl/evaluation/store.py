@@ -331,6 +331,38 @@ def merge_other_tasks(summary: dict, previous: dict | None, defaults: dict | Non
             "other_tasks_from": list(entries.values())}
 
 
+def simulator_note(summary: dict) -> str:
+    """One line naming the rows whose evaluations ran on another MuJoCo than the summary's machine, per task and
+    version ("not recorded": an evaluation from before reports recorded it); ``""`` when every row ran on it or
+    the summary records no version. A summary's machine is its last run's, and a cached evaluation outlives an
+    install, so a row keeps its own.
+
+    Examples:
+        >>> rows = [{"task": "a", "mujoco": "4.2.0"}, {"task": "b", "mujoco": "4.1.0"}, {"task": "b"}]
+        >>> simulator_note({"software": {"mujoco": "4.2.0"}, "rows": rows})
+        'Evaluated on another simulator than this machine (mujoco 4.2.0): b (1 row on mujoco 4.1.0, 1 not recorded)'
+        >>> simulator_note({"software": {"mujoco": "4.2.0"}, "rows": rows[:1]})
+        ''
+    """
+    here = (summary.get("software") or {}).get("mujoco")
+    if here is None:  # a summary from before summaries recorded versions: nothing to compare with
+        return ""
+    other: dict[str, dict[str, int]] = {}
+    for row in summary["rows"]:
+        version = row.get("mujoco")
+        if version != here:
+            counts = other.setdefault(row["task"], {})
+            counts[version or ""] = counts.get(version or "", 0) + 1
+    if not other:
+        return ""
+
+    def count(version: str, n: int) -> str:
+        return f"{n} not recorded" if not version else f"{n} row{'s' if n > 1 else ''} on mujoco {version}"
+
+    return (f"Evaluated on another simulator than this machine (mujoco {here}): " + "; ".join(
+        f"{task} ({', '.join(count(v, n) for v, n in sorted(c.items(), reverse=True))})" for task, c in other.items()))
+
+
 def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
                   plot: Callable[[dict, Path], object] | None = None, plot_name: str = "") -> None:
     """Write ``out/summary.json``, ``out/table.md`` (the command and the machine, then ``table(summary)``) and,
@@ -347,6 +379,8 @@ def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
         header += f" from: `{earlier['command']}`"
         header += f" ({settings})\n\n" if settings else "\n\n"
     header += f"Machine: {summary['machine']}\n\n"
+    note = simulator_note(summary)
+    header += f"{note}\n\n" if note else ""
     (out / "table.md").write_text(header + table(summary) + "\n")
     if plot is None:
         return
