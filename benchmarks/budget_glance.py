@@ -75,6 +75,8 @@ RECORDED_SOURCES = {
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm")),
                                        ("recorded30k_stride25", ("sril_act", "stride2.5", "stock"), "budget30k_tr_rerun"),
                                        ("recorded30k_tr_stiff", ("sril_act", "stride3 recorded", "high"),
+                                        "budget30k_tr_rerun"),
+                                       ("tr_stride_stiff", ("sril_act", "stride4 recorded", "firm"),
                                         "budget30k_tr_rerun")]),
     "bimanual_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
                                        ("recorded30k", ("sril_act", "stride3 recorded", "firm"))]),
