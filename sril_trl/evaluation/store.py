@@ -365,8 +365,9 @@ def simulator_note(summary: dict) -> str:
 
 def write_summary(summary: dict, out: Path, table: Callable[[dict], str],
                   plot: Callable[[dict, Path], object] | None = None, plot_name: str = "") -> None:
-    """Write ``out/summary.json``, ``out/table.md`` (the command and the machine, then ``table(summary)``) and,
-    with ``plot``, ``out/<plot_name>`` (a plot that fails is a warning: it must not lose the results)."""
+    """Write ``out/summary.json``, ``out/table.md`` (the command, the machine and its :func:`simulator_note`, then
+    ``table(summary)``) and, with ``plot``, ``out/<plot_name>`` (a plot that fails is a warning: it must not lose
+    the results)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(summary, out / "summary.json")
