@@ -64,7 +64,10 @@ def test_stock_gains_are_bit_identical_to_the_scene():
 
 
 @pytest.mark.parametrize("gains, message", [
-    ({"kp": 3}, r"unknown gains keys \['kp'\]; expected some of \['arm', 'gripper', 'damping', 'force'\]"),
+    ({"kp": 3}, r"unknown gains keys \['kp'\]; expected some of \['arm', 'gripper', 'damping', 'force', 'boost', "
+                r"'boost_clip', 'boost_gripper'\]"),
+    ({"boost": -1}, r"gains 'boost' must be a finite number >= 0, got -1"),
+    ({"boost": 1, "boost_clip": 0}, r"gains 'boost_clip' must be a finite number > 0, got 0"),
     ({"arm": -1}, r"gains 'arm' must be a finite number > 0, got -1"),
     ({"damping": -0.1}, r"gains 'damping' must be a finite number >= 0, got -0.1"),
     ({"force": float("nan")}, r"gains 'force' must be a finite number > 0, got nan"),
@@ -81,6 +84,35 @@ def test_gains_cli_syntax():
     with pytest.raises(ValueError, match=r"gains 'arm': 'x' is not a number"):
         parse_gains("arm=x")
     assert ServoGains(arm=2).name == "arm=2,gripper=1,damping=0,force=1" and ServoGains(3, 3, 0.01, 3).name == "high"
+
+
+def test_a_software_boost_sends_the_clipped_boosted_command_and_changes_no_servo():
+    gains = parse_gains("stock,boost=1,boost_clip=0.02,boost_gripper=2")
+    assert gains.boosted and not gains.is_stock and gains.servos.is_stock
+    assert parse_gains(gains.name) == gains and ServoGains.resolve(gains.to_dict()) == gains
+    assert "boost" not in ServoGains().to_dict() and repr(ServoGains()) == \
+        "ServoGains(arm=1.0, gripper=1.0, damping=0.0, force=1.0)"
+    env, stock = make_env("transfer_cube", gains=gains, seed=0), make_env("transfer_cube", seed=0)
+    for name in ("actuator_gainprm", "actuator_biasprm", "actuator_forcerange"):
+        assert np.array_equal(getattr(env.physics.model, name), getattr(stock.physics.model, name)), name
+    td = env.reset()
+    q = td["observation", "qpos"].double()
+    plan = q.clone()
+    plan[0] += 0.01  # within the clip: sent 0.01 + 0.01 ahead
+    plan[1] -= 0.5  # beyond it: sent 0.5 + 0.02 behind
+    plan[6] = q[6] - 0.25  # gripper: 0.25 + 2 x 0.25 toward closing
+    env.step(td.set("action", plan.float()))
+    sent_arm = env.physics.data.ctrl[[0, 1]]
+    np.testing.assert_allclose(sent_arm, [float(q[0]) + 0.02, float(q[1]) - 0.52], atol=1e-6)
+    from sril_trl.envs.robot import gripper_unnormalize
+    np.testing.assert_allclose(env.physics.data.ctrl[6], gripper_unnormalize(float(q[6]) - 0.75), atol=1e-6)
+    # the observation's last command is the plan's, not the boosted one
+    assert torch.allclose(env.step(td.set("action", plan.float()))["next", "observation", "last_action"],
+                          plan.float())
+    # an unboosted env sends the plan itself
+    stock.reset()
+    stock.step(td.set("action", plan.float()))
+    np.testing.assert_allclose(stock.physics.data.ctrl[[0, 1]], plan[[0, 1]].numpy(), atol=1e-6)
 
 
 @pytest.mark.parametrize("control", ["joint", "joint_velocity"])

@@ -21,7 +21,19 @@ def test_a_servo_setting_is_a_gains_text_with_an_optional_boost():
     gains, boost = script.parse_setting("stock@0.5:arm")
     assert gains.is_stock and (boost.gain, boost.dims) == (0.5, list(ARM_DIMS))
     assert script.parse_setting("firm@2")[1].dims == list(range(keys.ACTION_DIM))
-    with pytest.raises(ValueError, match=r"a boost is @GAIN or @GAIN:arm, got 'stock@1:legs'"):
+    gains, boost = script.parse_setting("stock@1:waist+shoulder")
+    assert (boost.gain, boost.dims, boost.clip) == (1.0, [0, 1, 7, 8], None)  # both arms' waist and shoulder
+    assert script.parse_setting("stock@1:waist+shoulder:0.02")[1].clip == 0.02
+    gains, both = script.parse_setting("stock@1:waist+shoulder:0.02@2:gripper")
+    assert [(b.gain, b.dims, b.clip) for b in both] == [(1.0, [0, 1, 7, 8], 0.02), (2.0, [6, 13], None)]
+    with pytest.raises(ValueError, match=r"the boosts of 'stock@1:arm@2:waist' overlap: each dim may be boosted once"):
+        script.parse_setting("stock@1:arm@2:waist")
+    with pytest.raises(ValueError, match=r"a boost clip must be a number \(rad\), got 'x' in 'stock@1:arm:x'"):
+        script.parse_setting("stock@1:arm:x")
+    with pytest.raises(ValueError, match=r"CommandBoost: clip must be a number > 0 or None, got 0.0"):
+        script.parse_setting("stock@1:arm:0")
+    with pytest.raises(ValueError, match=r"unknown joints \['legs'\] in a boost; known: arm or "
+                                         r"waist\+shoulder\+elbow\+forearm_roll\+wrist_angle\+wrist_rotate\+gripper"):
         script.parse_setting("stock@1:legs")
     with pytest.raises(ValueError, match=r"a boost gain must be a number, got 'x' in 'stock@x'"):
         script.parse_setting("stock@x")
@@ -49,6 +61,10 @@ def test_the_boost_sends_the_plan_plus_gain_times_its_error_on_its_dims_only():
         moved[gain] = float(out["next"][keys.QPOS][0] - start[keys.QPOS][0])
         stepped.close()
     assert 0 < moved[0.0] < moved[2.0]
+    # clipped: the error beyond 0.02 rad is not boosted (0.1 ahead is sent 0.1 + 2 x 0.02 ahead)
+    clipped = script.CommandBoost(2.0, dims=ARM_DIMS, clip=0.02)
+    sent = clipped._inv_call(td.clone().set(keys.ACTION_KEY, plan))[keys.ACTION_KEY]
+    assert float(sent[0] - qpos[0]) == pytest.approx(0.14, abs=1e-6)
     with pytest.raises(KeyError, match=r"CommandBoost needs the observed joint positions \('observation', 'qpos'\)"):
         env.transform.inv(td.exclude("observation").set(keys.ACTION_KEY, plan))
     env.close()

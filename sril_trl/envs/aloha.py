@@ -315,6 +315,8 @@ class AlohaEnv(EnvBase):
             # ctrl = q* + (kv / kp) qd*: with bias -kp q - kv qd the force is kp (q* - q) + kv (qd* - qd)
             action = action[:14] + self.gains.damping * action[14:]
         if self.control != "ee":
+            if self.gains.boosted:
+                action = self.gains.boost_command(action[:14], self._robot_state()[0])
             left, right = action[:7], action[7:]
             gl, gr = gripper_unnormalize(left[6]), gripper_unnormalize(right[6])
             data.ctrl[:] = np.concatenate([left[:6], [gl, -gl], right[:6], [gr, -gr]])
