@@ -33,6 +33,7 @@ import json
 import sys
 from pathlib import Path
 
+from sril_trl.envs.control import parse_gains
 from sril_trl.evaluation.store import EXECUTION_FIELDS, ROW_FIELDS
 from sril_trl.evaluation.rows import row_key, with_train_data
 from sril_trl.evaluation.table1 import PAPER_TABLE_I, PAPER_TASKS, pooled_cells
@@ -213,7 +214,7 @@ def recorded_rows(summaries: dict[str, dict], sources: dict = RECORDED_SOURCES) 
             if steps[0] != steps[1]:
                 raise ValueError(f"{task}: {folder} trained {steps[0]} steps and {act_folder} {steps[1]} steps; "
                                  "a ratio needs one budget")
-            bar = STOCK_RATIO if key[2] == "stock" else TIME_RATIO
+            bar = STOCK_RATIO if on_stock_servos(key[2]) else TIME_RATIO
             ratio = fast["robot_time_s"] / act["robot_time_s"]
             out.append({
                 "task": task, "name": name, "steps": steps[0], "act_source": act_folder, "source": folder,
@@ -242,7 +243,7 @@ def recorded_table(rows: list[dict], sources: dict = RECORDED_SOURCES) -> str:
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     lines.append("")
     for servos, label in ((True, "stock servos (<= 0.5x)"), (False, "stiffer servos (<= 0.35x)")):
-        mine = [r for r in rows if (r["fast"][2] == "stock") == servos]
+        mine = [r for r in rows if on_stock_servos(r["fast"][2]) == servos]
         stride3 = {r["task"] for r in mine if r["fast_met"] and _method(r["fast"]) == "stride3"}
         anyrow = {r["task"] for r in mine if r["fast_met"]}
         lines.append(f"On the {label}: met on {len(stride3)} of {len(tasks)} tasks by the stride3 row, on "
@@ -254,6 +255,17 @@ def recorded_table(rows: list[dict], sources: dict = RECORDED_SOURCES) -> str:
     if missing:
         lines.append(f"Not in the results yet: {', '.join(dict.fromkeys(missing))}.")
     return "\n".join(lines) + "\n"
+
+
+def on_stock_servos(gains: str) -> bool:
+    """Whether a row's servos are the stock ones, its commands boosted in software or not (a boost changes
+    the commands, not the servos: issue 27's stock-servo bar applies).
+
+    Examples:
+        >>> on_stock_servos("stock"), on_stock_servos("stock,boost=1,boost_clip=0.03,boost_gripper=1"), on_stock_servos("firm")
+        (True, True, False)
+    """
+    return parse_gains(gains).servos.is_stock
 
 
 def _method(key: tuple[str, str, str]) -> str:

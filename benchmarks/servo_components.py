@@ -13,14 +13,22 @@ Usage::
         --run runs/bench/recorded10k/runs/bimanual_insertion/act_stride3_stock_s0,... \\
         --servos "stock;high;gripper=3;arm=3;arm=3,damping=0.01,force=3;force=3" --episodes 20 [--json out.json]
     .venv/bin/python benchmarks/servo_components.py --plot out.json ... --png servos.png   # no evaluation
+    .venv/bin/python benchmarks/servo_components.py --task bimanual_insertion --step-response \
+        --servos "stock;high;stock,boost=1,boost_clip=0.03,boost_gripper=1" --step-sizes 0.01,0.03,0.1   # no policy
 
 ``--servos`` is a ``;``-separated list of ``sril eval --gains`` settings (a preset or ``arm=3,force=3``), each
 optionally with ``@GAIN`` (all 14 position dims), ``@GAIN:arm`` (the arm joints only) or ``@GAIN:waist+shoulder``
 (the named joints of both arms): the same servos with a
 :class:`CommandBoost` of that gain, a stiffer servo made in software at
 the control rate (``stock@2`` pushes as ``arm=3,gripper=3`` would at each step's start, up to the stock force limits;
-the stock servos have no damping, and an outer loop sampled every 20 ms can make them ring instead). A row
-counts the episodes that faulted and those in which MuJoCo reset a state whose accelerations blew up (``unstable``).
+the stock servos have no damping, and an outer loop sampled every 20 ms can make them ring instead);
+``@GAIN:JOINTS:CLIP`` clips the boosted error to CLIP rad, and several ``@`` boosts of disjoint joints combine.
+A gains text with the boost fields (``stock,boost=1,boost_clip=0.03,boost_gripper=1``, :class:`ServoGains`) makes
+the same clipped boost inside the env, as ``sril eval`` and ``sril bench`` run it. A row counts the episodes that
+faulted and those in which MuJoCo reset a state whose accelerations blew up (``unstable``).
+
+``--step-response``: no policy; the fraction of a small step of each arm joint's target covered after 1-15
+control steps, from rest, under each setting (``--step-sizes``).
 """
 from __future__ import annotations
 
@@ -263,6 +271,7 @@ def main() -> None:
     parser.add_argument("--json", default=None)
     parser.add_argument("--step-response", action="store_true",
                         help="print each setting's step responses on --task (no policy, no --run); run nothing else")
+    parser.add_argument("--step-sizes", default="0.01,0.03", help="with --step-response: comma-separated steps (rad)")
     args = parser.parse_args()
     if args.plot:
         plot([json.loads(Path(f).read_text()) for f in args.plot], args.png)
@@ -276,7 +285,11 @@ def main() -> None:
             raise SystemExit(f"servo_components: {err}") from None
         print(f"{platform.platform()}, MuJoCo {mujoco_version()}; {args.task}: the fraction of a step of one joint "
               f"covered after k control steps of {DT * 1000:.0f} ms, from rest\n")
-        print(step_table(args.task, settings))
+        try:
+            sizes = [float(v) for v in args.step_sizes.split(",") if v.strip()]
+        except ValueError:
+            raise SystemExit(f"servo_components: --step-sizes must be numbers, got {args.step_sizes!r}") from None
+        print(step_table(args.task, settings, sizes=sizes))
         return
     if not (args.task and args.run):
         raise SystemExit("servo_components: --task and --run are required (or --plot JSON ...)")

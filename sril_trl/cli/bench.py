@@ -45,7 +45,8 @@ def register(sub) -> None:
                    help="demo accelerations of the SRIL checkpoints: spam, spamP (SPAM keeping ~P%% of the steps), "
                    "strideN (e.g. stride2.5), phaseP-C[qQ], gripperP-C[lL], entropy, entropyP-C (default: spam)")
     p.add_argument("--gains", type=_strs, default=["stock"],
-                   help="servo settings, each run by every row: stock, high, firm or arm=A;damping=D... (default: stock)")
+                   help="servo settings, each run by every row: stock, high, firm, arm=A;damping=D... or a preset with "
+                   "a software command boost, stock;boost=1;boost_clip=0.03;boost_gripper=1 (default: stock)")
     p.add_argument("--sril-gains", type=_strs, default=None,
                    help="servo settings of the SRIL checkpoints (default: all of --gains)")
     p.add_argument("--calibrate", action="store_true",

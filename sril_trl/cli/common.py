@@ -112,5 +112,6 @@ def add_gains_argument(parser: argparse.ArgumentParser, default="stock", help_te
     parser.add_argument(
         "--gains", type=gains_type, default=default,
         help=help_text or "servos: stock, high (kp x3, damping 0.01 s, force limits x3), firm (kp x2) or "
-        "arm=A,gripper=G,damping=D,force=F (default: %(default)s)",
+        "arm=A,gripper=G,damping=D,force=F, optionally with a command boost made in software after a preset: "
+        "stock,boost=1,boost_clip=0.03,boost_gripper=1 (default: %(default)s)",
     )
