@@ -54,6 +54,9 @@ SOURCES = {
 PAPER_GAP, SUCCESS_GAP, TIME_RATIO = 0.10, 0.03, 0.35
 #: issue 27's time bars for rows trained on recorded demos: on the servos that recorded them, and on stiffer ones
 STOCK_RATIO = 0.5
+#: the stock servos with the clipped command boost chosen on insertion's validation seeds (docs/results_fast.md)
+BOOSTED = "stock,boost=1,boost_clip=0.03,boost_gripper=1"
+
 #: task -> (ACT (TE)'s results folder, [(the recorded row's folder, its key[, its own ACT (TE) folder]), ...]), at
 #: each task's chosen budget: 30000 steps for stack and the restore tasks, 10000 for insertion, the bench's 3000 for
 #: the other two
@@ -61,7 +64,10 @@ RECORDED_SOURCES = {
     "transfer_cube": ("fast_actnet+tc_seed2", [("recorded", ("sril_act", "stride3", "stock")),
                                                ("recorded", ("sril_act", "stride3 recorded", "high")),
                                                ("recorded_stride2", ("sril_act", "stride2", "stock")),
-                                               ("recorded_stride25+tc_seed2", ("sril_act", "stride2.5", "stock"))]),
+                                               ("recorded_stride25+tc_seed2", ("sril_act", "stride2.5", "stock")),
+                                               # the clipped command boost, beside its own ACT (TE) and stock row
+                                               ("tc_boost", ("sril_act", "stride3", "stock"), "tc_boost"),
+                                               ("tc_boost", ("sril_act", "stride3 recorded", BOOSTED), "tc_boost")]),
     "bimanual_extraction": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
                                          ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
     "bimanual_stack": ("budget30k+stack_seed2", [("recorded30k", ("sril_act", "stride3", "stock")),
@@ -69,7 +75,9 @@ RECORDED_SOURCES = {
                                                  ("recorded30k_stride25", ("sril_act", "stride2.5", "stock"))]),
     "bimanual_insertion": ("budget10k", [("recorded10k", ("sril_act", "stride3", "stock")),
                                          ("recorded10k", ("sril_act", "stride3 recorded", "high")),
-                                         ("recorded10k_stride2", ("sril_act", "stride2", "stock"))]),
+                                         ("recorded10k_stride2", ("sril_act", "stride2", "stock")),
+                                         ("ins_boost", ("sril_act", "stride3", "stock"), "ins_boost"),
+                                         ("ins_boost", ("sril_act", "stride3 recorded", BOOSTED), "ins_boost")]),
     # budget30k's ACT (TE) and recorded30k's demos come from the MuJoCo 4.1.0 install; the rows trained on demos
     # recorded afresh on 4.2.0 meet ACT (TE) trained again on those (budget30k_tr_rerun)
     "transfer_restore": ("budget30k", [("recorded30k", ("sril_act", "stride3", "stock")),
