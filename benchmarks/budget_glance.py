@@ -67,7 +67,9 @@ RECORDED_SOURCES = {
                                                ("recorded_stride25+tc_seed2", ("sril_act", "stride2.5", "stock")),
                                                # the clipped command boost, beside its own ACT (TE) and stock row
                                                ("tc_boost", ("sril_act", "stride3", "stock"), "tc_boost"),
-                                               ("tc_boost", ("sril_act", "stride3 recorded", BOOSTED), "tc_boost")]),
+                                               ("tc_boost", ("sril_act", "stride3 recorded", BOOSTED), "tc_boost"),
+                                               ("tc25_boost", ("sril_act", "stride2.5", "stock"), "tc25_boost"),
+                                               ("tc25_boost", ("sril_act", "stride2.5 recorded", BOOSTED), "tc25_boost")]),
     "bimanual_extraction": ("fast_new", [("recorded_new", ("sril_act", "stride3", "stock")),
                                          ("recorded_new", ("sril_act", "stride3 recorded", "firm"))]),
     "bimanual_stack": ("budget30k+stack_seed2", [("recorded30k", ("sril_act", "stride3", "stock")),
